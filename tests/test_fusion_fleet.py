@@ -14,6 +14,7 @@ from agent.sim.fleet import (
     build_world,
     fuse_and_score,
     pass_scene,
+    passed_at,
     schedule,
 )
 from agent.sim.world import KIND_CAR
@@ -151,17 +152,39 @@ def test_scoring_counts_single_pass_errors(tmp_path):
     assert fused.occ_err + fused.free_err <= f0.occ_err + f0.free_err + 2
 
 
-def test_scoring_on_stalls_unchanged_since_seen(tmp_path):
-    rep = fuse_and_score(_results({}), CAL, OPT, tmp_path)
-    same, every = rep.unchanged[">= 3"], rep.at_least_3[0]
-    # A subset of the same samples (here all: the synthetic passes take no time, so no
-    # stall changes while one is there).
-    assert 0 < same.occ + same.free <= every.occ + every.free
-    assert same.occ_err + same.free_err <= every.occ_err + every.free_err
-    assert sum(c.occ + c.free for k, c in rep.unchanged.items() if k != ">= 3") > 0
-    # A pass that takes ten minutes: stalls that changed meanwhile are left out.
+def test_passed_at_is_the_closest_approach_within_the_segment():
+    from agent.sim.world import Stall
+
+    square = np.array([[2.5, 4.0], [3.5, 4.0], [3.5, 6.0], [2.5, 6.0]])
+    st = Stall("A-001", "perpendicular", square)
+    t = np.arange(0.0, 10.0, 0.25)
+    track = np.column_stack([t, t * 1.0, np.zeros_like(t)])  # 1 m/s along x
+    assert passed_at(track, st, 0.0, 10.0) == pytest.approx(3.0)
+    assert passed_at(track, st, 5.0, 9.0) == pytest.approx(5.0)  # nearest within the span
+    assert passed_at(track, st, 20.0, 30.0) == 30.0  # no track there: the span's end
+    assert passed_at(None, st, 0.0, 30.0) == 30.0
+
+
+def test_scoring_against_the_truth_when_the_probe_passed(tmp_path):
+    # Passes that take ten minutes, the probe passing every stall at their start, and a
+    # detector that judges perfectly what it saw: against the truth at the pass's end the
+    # cars that came or went meanwhile count as errors, against the truth when the probe
+    # passed they do not.
     slow = _results({})
+    worlds = {}
     for r in slow:
-        r.messages[0]["segment"]["t_start"] -= 600.0
-    rep2 = fuse_and_score(slow, CAL, OPT, tmp_path / "slow")
-    assert rep2.unchanged[">= 3"].occ + rep2.unchanged[">= 3"].free < every.occ + every.free
+        msg = r.messages[0]
+        t_seen = msg["segment"]["t_end"] - 600.0
+        msg["segment"]["t_start"] = t_seen
+        w = worlds.setdefault(r.spec.place, build_world(r.spec.place, OPT))
+        truth = {st.id: st.occupied_at(t_seen) for st in w.stalls}
+        for s in msg["stalls"]:
+            s["occupied"] = truth[s["id"]]
+        r.track = np.array([[t_seen, 0.0, 0.0]])
+    rep = fuse_and_score(slow, CAL, OPT, tmp_path)
+    seen, end = rep.at_least_3[0], rep.at_end[">= 3"]
+    assert seen.occ + seen.free == end.occ + end.free > 0  # the same judgements
+    n = seen.occ + seen.free
+    assert seen.occ_err + seen.free_err <= 0.01 * n
+    assert end.occ_err + end.free_err >= seen.occ_err + seen.free_err + 5
+    assert sum(c.occ + c.free for k, c in rep.at_end.items() if k != ">= 3") > 0

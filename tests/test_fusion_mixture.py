@@ -17,7 +17,6 @@ from agent.fusion.belief import (
     Markov,
     Measurement,
     StallModel,
-    message_weights,
     mixture_likelihood,
     update,
 )
@@ -86,15 +85,6 @@ def test_mixture_likelihood_by_hand():
     # Weight 0: the judgement says nothing about this stall.
     lo, lf = mixture_likelihood(0.97, 0.03, 0.0, 0.7)
     assert lo == pytest.approx(lf)
-
-
-def test_message_weights_leave_each_judgement_out_by_hand():
-    # Two stalls, cavities 0.9 and 0.5, both judged occupied with (0.9, 0.1), prior 0.5:
-    # Z = (0.82, 0.5), B = (0.5, 0.5), r = (log 1.64, 0); eps 0.2 -> prior log odds log 4.
-    w = message_weights([0.9, 0.5], [(0.9, 0.1), (0.9, 0.1)], [0.5, 0.5], 0.2)
-    assert w[0] == pytest.approx(0.8)  # its own agreement does not count for itself
-    assert w[1] == pytest.approx(4 * 1.64 / (4 * 1.64 + 1))
-    assert message_weights([0.9], [(0.9, 0.1)], [0.5], 0.0) == [1.0]
 
 
 def converged(measurement: Measurement, passes=4) -> BeliefMap:
@@ -355,3 +345,49 @@ def test_revised_weights_are_stored_and_restored(tmp_path):
     assert {s: ing.beliefs.retained(s) for s in IDS} == kept
     assert {s: ing.beliefs.belief(s).p_occupied for s in IDS} == pytest.approx(beliefs_now)
     ing.store.close()
+
+
+def test_three_agreeing_misregistered_messages_do_not_outvote_the_history():
+    # Seen in the fleet simulation (seed 2): a lot well known from several passes; then a
+    # pass whose first segment took the wrong pitch alias and whose second did not, and
+    # right after it a second car's pass with both segments on the same wrong alias. The
+    # wrong alias asks that every stall of the row changed within two minutes; three bad
+    # messages are far likelier. Weighing one message at a time settled on the first
+    # reading (no single flip could leave it); the window's joint labels must not.
+    measurement = Measurement(0.01, 0.03, misaligned=0.04)
+    bm = beliefs(measurement, prior=0.7, turnover=0.5)
+    t = T0
+    for k in range(5):  # the history: good passes ten minutes apart
+        bm.fuse_message(msg(TRUTH, t, vid=f"probe-0{k + 1}", seq=1))
+        t += 600.0
+    bm.fuse_message(msg(shifted(TRUTH), t, vid="probe-06", seq=1))
+    bm.fuse_message(msg(TRUTH, t + 40.0, vid="probe-06", seq=2))
+    bm.fuse_message(msg(shifted(TRUTH), t + 150.0, vid="probe-07", seq=1))
+    bm.fuse_message(msg(shifted(TRUTH), t + 190.0, vid="probe-07", seq=2))
+    end = t + 190.0
+    wrong = [s for s in IDS if shifted(TRUTH)[s] != TRUTH[s]]
+    assert len(wrong) >= 9
+    assert all((bm.p_at(s, end) >= 0.5) == TRUTH[s] for s in IDS)
+    for key in (("probe-06", 1), ("probe-07", 1), ("probe-07", 2)):
+        assert max(bm.messages[key].weights) < 0.05, key
+    assert min(bm.messages[("probe-06", 2)].weights) > 0.95
+
+
+def test_window_labels_by_the_joint_likelihood_by_hand():
+    # Two stalls, one message each way: the forward pass's log-likelihood by hand, and
+    # the label that a zero misregistration share fixes.
+    from agent.fusion.alignment import StallChain, WindowMessage, chain_loglik, window_weights
+
+    m = WindowMessage(("A",), (True,), ((0.9, 0.2),), (0.5,), 0.1)
+    chain = StallChain(((0.0, (0.8, 0.4), None), (10.0, None, (0, 0))), 0.5, 0.0)
+    # p = 0.5; first: 0.5*0.8 + 0.5*0.4 = 0.6, p = 2/3; second (good): 2/3*0.9 + 1/3*0.2
+    good = math.log(0.6) + math.log(2 / 3 * 0.9 + 0.2 / 3)
+    assert chain_loglik(chain, [True], [m]) == pytest.approx(good)
+    # bad: p_bad(z) = 0.5*0.9 + 0.5*0.2
+    assert chain_loglik(chain, [False], [m]) == pytest.approx(math.log(0.6) + math.log(0.55))
+    labels, w = window_weights([m], {"A": chain})
+    assert labels == [True]
+    # its only stall left out: the prior share alone
+    assert w == [[pytest.approx(0.9)]]
+    none = WindowMessage(("A",), (True,), ((0.9, 0.2),), (0.5,), 0.0)
+    assert window_weights([none], {"A": chain}) == ([True], [[1.0]])

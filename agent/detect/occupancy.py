@@ -353,8 +353,13 @@ def detect_segment(
             gap_rows.append((side, float(sa), float(sb), mg.start_xy, mg.end_xy, mg.length_m))
             gap_s[side].append((float(sa), float(sb)))
             n_svm += mg.method == "svm"
-        # ... and before the first and after the last, up to where the sensors' view ended
-        cov = observed.covered_interval(frame, side * face, poses_c, veh)
+        # ... and before the first and after the last, up to where the sensors' view ended:
+        # as deep inside the row as a stall must be seen to count as observed. Right at the
+        # faces of a row close to the path (a parallel row's flanks ~2 m off) the wedges of
+        # the front, side and rear sensors leave holes between them; the longest unbroken
+        # run there can be just where the probe stood still, and a free stretch before
+        # the first car would then be lost.
+        cov = observed.covered_interval(frame, side * (face + params.observe_depth_m), poses_c, veh)
         if cov is not None:
             lo, hi = cov
             if members:

@@ -20,18 +20,19 @@ detector (``occupied`` in an occupancy message), so:
   alias reports every stall one stall off: its errors are correlated, and a model of
   independent judgements over-trusts it. So each message is, with the prior probability
   ``misaligned`` (calibration: the share of misregistered segments), a report of other
-  stalls, p(z | m) = (1 - eps) p_good(z | m) + eps p_bad(z), jointly over its stalls: the
-  posterior weight of "well registered" follows from how the message's judgements agree
-  with the current beliefs of the stalls it reports (``message_weights``, leaving each
-  judgement's own agreement out of its weight), and each judgement enters with the
-  mixture likelihood at that weight (``mixture_likelihood``). That is the exact
-  factor-graph message of the mixture to each stall given the others' beliefs, then
-  projected back to independent stalls (assumed density filtering). The recent messages
-  are then weighed again against everything else (each stall's other observations,
-  before and after, forward-backward), starting from the prior trust in each: a
-  misregistered first report, which nothing could contradict when it came, is recognised
-  once well-registered ones outnumber it. (Misregistered passes that agree with each
-  other, the same wrong alias several times in a row, outvote a good one the same way.)
+  stalls, p(z | m) = (1 - eps) p_good(z | m) + eps p_bad(z), jointly over its stalls.
+  Whether a message is well registered shows only against the others, so the recent
+  messages (a window as long as the stalls stay correlated) are labelled together by the
+  exact joint likelihood of whole labellings, the stalls being independent hidden Markov
+  chains given the labels (``agent.fusion.alignment``: a few candidate labellings, those
+  that flip a consistent group of messages at once among them, then single flips). Each
+  judgement then enters with the mixture likelihood (``mixture_likelihood``) at its
+  weight: P(its message is well registered) given the other messages' labels, its own
+  stall's factor left out, so a stall that truly changed does not discredit its own
+  report. A misregistered first report, which nothing could contradict when it came, is
+  recognised once well-registered ones outnumber it; three agreeing misregistered
+  messages after one good one do not outvote a row's history, which would need every
+  stall of the row to have changed within minutes.
 - **Prediction.** Parked cars come and go, so between observations the belief relaxes
   toward the prior. A two-state continuous-time Markov chain per stall, arrivals (free to
   occupied) at rate a and departures at rate d, has the stationary occupancy
@@ -60,6 +61,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent.fusion import alignment
+
 # No belief is ever certain: after many agreeing passes p would round to exactly 0 or 1 in
 # floating point, and then no contrary observation could ever move it again.
 P_MIN = 1e-6
@@ -71,17 +74,14 @@ FORGET_TOLERANCE = 1e-4
 MAX_HISTORY = 256
 # Recent messages are weighed again while the Markov weight between their time and the new
 # message's, exp(-rate dt), is at least this (further apart, the stalls have had time to
-# change and say little about each other); at most this many are kept, sweeps, and a
-# weight change below the tolerance is no change. Bounds on the work, not model numbers.
+# change and say little about each other); at most this many are kept. Bounds on the
+# work, not model numbers.
 REVISIT_CORRELATION = 0.25
 MAX_MESSAGES = 512
-REVISIT_SWEEPS = 3
-REVISIT_TOLERANCE = 1e-3
-# A vehicle's messages this close in time belong to one pass of a place (a lot or street
-# takes a minute or two): they share the GPS bias and the detector's registration memory,
-# so one is not checked against another. (The daemon's own passes, minutes apart and
-# more, still check each other.)
-SAME_PASS_S = 300.0
+# Of those, the newest this many are labelled jointly (agent.fusion.alignment: its
+# candidates cost messages^2 x observations); older ones keep the weights they have and
+# enter as fixed likelihoods. A lot passed every ten minutes has ~14 messages in its window.
+MAX_JOINT_MESSAGES = 24
 
 
 def _clip_p(p: float) -> float:
@@ -237,42 +237,6 @@ def mixture_likelihood(
     return weight * l_occ + (1.0 - weight) * bad, weight * l_free + (1.0 - weight) * bad
 
 
-def message_weights(
-    cavities: list[float],
-    likelihoods: list[tuple[float, float]],
-    priors: list[float],
-    misaligned: float,
-) -> list[float]:
-    """Per judgement of one message, the probability that the message is well registered,
-    from how the message's OTHER judgements agree with the beliefs of their stalls.
-
-    The message is, with prior probability ``misaligned`` (calibration: the share of
-    misregistered segments), a report whose judgements belong to other stalls: then
-    p(z_r) = p_bad(z_r) (``mixture_likelihood``), else the stalls' own measurement model.
-    With ``cavities`` c_r, each stall's P(occupied) from everything but this message, the
-    message's evidence for "well registered" is the product over its judgements of
-    Z_r / B_r, Z_r = c_r l_occ + (1 - c_r) l_free the judgement's predictive probability
-    and B_r = p_bad(z_r). The judgement r's own factor is left out of its weight (the
-    factor-graph message from the message to stall r): a stall that truly changed since
-    the last pass does not discredit its own report, and a misregistered message, whose
-    judgements disagree with many well-known stalls at once, moves none of them much.
-    """
-    n = len(cavities)
-    if misaligned <= 0.0 or n == 0:
-        return [1.0] * n
-    r = []
-    for c, (lo, lf), pi in zip(cavities, likelihoods, priors, strict=True):
-        z = c * lo + (1.0 - c) * lf
-        b = pi * lo + (1.0 - pi) * lf
-        r.append(math.log(z / b))
-    total = math.log((1.0 - misaligned) / misaligned) + math.fsum(r)
-    out = []
-    for ri in r:
-        x = total - ri
-        out.append(1.0 / (1.0 + math.exp(-x)) if x > -700 else 0.0)
-    return out
-
-
 @dataclass(frozen=True)
 class Belief:
     """A stall's P(occupied) just after its latest observation, at time ``t``."""
@@ -373,19 +337,6 @@ class Revision:
     weight: float
 
 
-def _transition_back(b1: float, b0: float, dt: float, model: StallModel) -> tuple[float, float]:
-    """A backward message (P(later | occupied), P(later | free)) carried ``dt`` earlier."""
-    mk = model.markov
-    if dt <= 0.0 or mk.rate_per_s == 0.0:
-        return b1, b0
-    e = math.exp(-mk.rate_per_s * dt)
-    pi = mk.prior
-    n1 = (pi + (1.0 - pi) * e) * b1 + (1.0 - pi) * (1.0 - e) * b0
-    n0 = pi * (1.0 - e) * b1 + (1.0 - pi + pi * e) * b0
-    s = n1 + n0
-    return n1 / s, n0 / s
-
-
 class BeliefMap:
     """The beliefs of many stalls, fed observation by observation in any order.
 
@@ -394,12 +345,11 @@ class BeliefMap:
     fused with; ``observations`` in a Belief counts every observation ever made of the
     stall. Given those likelihoods the belief does not depend on the order of arrival.
 
-    Messages (``fuse_message``) are weighed jointly (``message_weights``); the recent
-    ones, whose stalls are still correlated with the new message's (the Markov weight
-    exp(-rate dt) at least ``REVISIT_CORRELATION``), are weighed again against the beliefs
-    of everything else (each stall's other observations before and after, forward-
-    backward), a few sweeps: a misregistered report that came first is recognised once
-    the well-registered ones outnumber it, and the good one it made look wrong recovers.
+    Each message (``fuse_message``) is weighed with the recent ones whose stalls are still
+    correlated with its own (the Markov weight exp(-rate dt) at least
+    ``REVISIT_CORRELATION``): their labels, well registered or not, by the joint
+    likelihood of the window (``agent.fusion.alignment``), each stall's older observations
+    entering with the likelihoods they were fused with.
     With ``keep_revisions`` the changed likelihoods of earlier observations are left in
     ``revisions`` for the caller to store (``take_revisions``); a map kept only in memory
     (the daemon's) does not need them.
@@ -426,48 +376,6 @@ class BeliefMap:
 
     def p_at(self, stall_id: str, t: float) -> float:
         return p_at(self.belief(stall_id), t, self.model_for(stall_id))
-
-    def p_before(self, stall_id: str, t: float) -> float:
-        """P(occupied) at ``t`` from the observations up to ``t`` (for a late message: not
-        from the ones made after it)."""
-        model = self.model_for(stall_id)
-        b = self.belief(stall_id)
-        if b.t is None or t >= b.t:
-            return p_at(b, t, model)
-        k = bisect.bisect_right(self.history.get(stall_id, []), (t, True))
-        return p_at(replay(self.retained(stall_id)[:k], model), t, model)
-
-    def cavity(self, stall_id: str, t: float, exclude: tuple | set | None = None) -> float:
-        """P(occupied) at ``t`` from all the stall's retained observations but those of
-        message ``exclude`` (a key, or a set of keys): forward from the earlier ones, backward
-        from the later."""
-        if exclude is not None and not isinstance(exclude, set):
-            exclude = {exclude}
-        model = self.model_for(stall_id)
-        hist = self.history.get(stall_id, [])
-        liks = self.likelihoods.get(stall_id, [])
-        keys = self.keys.get(stall_id, [])
-        k = bisect.bisect_right(hist, (t, True))
-        b = prior_belief(model)
-        for i in range(k):
-            if exclude is None or keys[i] not in exclude:
-                b = observe(b, hist[i][0], hist[i][1], model, liks[i])
-        p = p_at(b, t, model)
-        b1 = b0 = 1.0
-        t_next = None
-        for i in range(len(hist) - 1, k - 1, -1):
-            ti = hist[i][0]
-            if t_next is not None:
-                b1, b0 = _transition_back(b1, b0, t_next - ti, model)
-            t_next = ti
-            if exclude is not None and keys[i] in exclude:
-                continue
-            b1, b0 = b1 * liks[i][0], b0 * liks[i][1]
-            s = b1 + b0
-            b1, b0 = b1 / s, b0 / s
-        if t_next is not None:
-            b1, b0 = _transition_back(b1, b0, t_next - t, model)
-        return _clip_p(p * b1 / (p * b1 + (1.0 - p) * b0))
 
     def retained(self, stall_id: str) -> list[tuple[float, bool, float, float]]:
         """The stall's retained observations in time order: (t, judged, l_occ, l_free)."""
@@ -580,30 +488,11 @@ class BeliefMap:
                     changed.add(sid)
         return changed
 
-    def _own_pass(self, key: tuple, t: float) -> set:
-        """The message and the vehicle's other kept messages of the same pass: they share
-        its GPS bias and the detector's registration memory, so they are no independent
-        witnesses of whether it is well registered."""
-        return {key} | {
-            k
-            for k, r in self.messages.items()
-            if k[0] == key[0] and key[0] and abs(r.t - t) < SAME_PASS_S
-        }
-
-    def _reweigh(self, key: tuple, rec: MessageRecord) -> float:
-        """Weighs a kept message again against everything else; the largest change."""
-        own = self._own_pass(key, rec.t)
-        cav = [self.cavity(sid, rec.t, own) for sid in rec.stalls]
-        weights = message_weights(cav, rec.good, rec.priors, rec.misaligned)
-        change = max((abs(a - b) for a, b in zip(weights, rec.weights, strict=True)), default=0.0)
-        self._set_weights(key, rec, weights)
-        return change
-
     def fuse_message(self, msg: dict) -> list[Fused]:
         """Every stall judgement of one (validated) occupancy message, observed at the end
-        of its segment (when the probe car last saw the stalls it reports), weighed jointly
-        by how well the message as a whole agrees with the map (``message_weights``); then
-        the recent messages are weighed again (class docstring). The detector's
+        of its segment (when the probe car last saw the stalls it reports); then the
+        recent messages, this one among them, are weighed again jointly (class
+        docstring, ``agent.fusion.alignment``). The detector's
         ``p_occupied``, where the message carries it, picks the judgement's confidence bin
         (``Measurement.likelihood``). The message is known by (vehicle_id, seq)."""
         t = float(msg["segment"]["t_end"])
@@ -620,11 +509,8 @@ class BeliefMap:
         ]
         priors = [m.markov.prior for m in models]
         eps = max((m.measurement.misaligned for m in models), default=0.0)
-        weights = [1.0] * len(stalls)
-        if eps > 0.0:
-            own = self._own_pass(key, t)
-            cav = [self.cavity(sid, t, own) for sid, _, _ in stalls]
-            weights = message_weights(cav, good, priors, eps)
+        # The prior trust first; the window's weighing (_revisit) sets the weights.
+        weights = [1.0 - eps] * len(stalls)
         for (sid, z, _), lik, w, pi in zip(stalls, good, weights, priors, strict=True):
             self.observe(sid, t, z, mixture_likelihood(*lik, w, pi), key)
         if eps > 0.0 and stalls:
@@ -650,8 +536,6 @@ class BeliefMap:
         return out
 
     def _revisit(self, key: tuple, rec: MessageRecord, models: list[StallModel]) -> None:
-        if REVISIT_SWEEPS <= 0:
-            return
         rates = [m.markov.rate_per_s for m in models]
         window = math.inf if min(rates) == 0.0 else math.log(1 / REVISIT_CORRELATION) / min(rates)
         # Forget kept messages that no new one can reach any more.
@@ -670,21 +554,34 @@ class BeliefMap:
             ),
             key=lambda k: self.messages[k].t,
         )
+        near = near[-MAX_JOINT_MESSAGES:]
         before = {k: list(self.messages[k].weights) for k in near}
-        # Start from the prior trust in every message, not from the weights they got on
-        # arrival: else a misregistered first report, having made the good ones after it
-        # look wrong, would keep them down (they agree with each other, not with it).
+        msgs = [self._window_message(k) for k in near]
+        index = {k: i for i, k in enumerate(near)}
+        chains = {}
+        for sid in {sid for k in near for sid in self.messages[k].stalls}:
+            model = self.model_for(sid)
+            entries = []
+            for (t, _), lik, k in zip(
+                self.history.get(sid, []),
+                self.likelihoods.get(sid, []),
+                self.keys.get(sid, []),
+                strict=True,
+            ):
+                if k in index:
+                    entries.append((t, None, (index[k], self.messages[k].stalls.index(sid))))
+                else:
+                    entries.append((t, lik, None))
+            chains[sid] = alignment.StallChain(
+                tuple(entries), model.markov.prior, model.markov.rate_per_s
+            )
+        previous = [
+            sum(self.messages[k].weights) >= 0.5 * len(self.messages[k].weights) for k in near
+        ]
+        _, weights = alignment.window_weights(msgs, chains, previous)
         dirty: set[str] = set()
-        for k in near:
-            r = self.messages[k]
-            dirty |= self._set_weights(k, r, [1.0 - r.misaligned] * len(r.stalls))
-        for _ in range(REVISIT_SWEEPS):
-            change = 0.0
-            for k in near:
-                dirty |= {sid for sid in self.messages[k].stalls}
-                change = max(change, self._reweigh(k, self.messages[k]))
-            if change <= REVISIT_TOLERANCE:
-                break
+        for k, w in zip(near, weights, strict=True):
+            dirty |= self._set_weights(k, self.messages[k], w)
         for k in near if self.keep_revisions else ():
             r = self.messages[k]
             for i, (sid, w) in enumerate(zip(r.stalls, r.weights, strict=True)):
@@ -695,6 +592,12 @@ class BeliefMap:
                         self.revisions.append(Revision(k, sid, r.t, lo, lf, w))
         for sid in dirty:
             self._recompute(sid)
+
+    def _window_message(self, key: tuple) -> alignment.WindowMessage:
+        r = self.messages[key]
+        return alignment.WindowMessage(
+            tuple(r.stalls), tuple(r.judged), tuple(r.good), tuple(r.priors), r.misaligned
+        )
 
     def take_revisions(self) -> list[Revision]:
         """The earlier observations weighed again since the last call (to be stored)."""

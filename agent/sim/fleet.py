@@ -9,8 +9,13 @@ and the fused map is scored against the truth.
   file): the rates, the share of misregistered segments and the rates per confidence bin
   of the detector's p_occupied;
 - the accuracy of the fused map right after a stall's 1st, 2nd, 3rd, 5th, 10th pass (a
-  stall judged occupied when the fused P(occupied) >= 0.5, against the truth at that
-  moment), beside the single-pass detector's on the same judgements;
+  stall judged occupied when the fused P(occupied) >= 0.5), against the truth when the
+  probe passed the stall (its closest approach on the true track), beside the
+  single-pass detector's on the same judgements and beside the same fused judgements
+  against the truth at the pass's end. The target is judged on the first: a car that
+  arrived or left in the minute or two between the probe passing its stall and the pass
+  ending (a street has ~1 such change a pass) is no error of the fusion, no sensor saw
+  it; how the map ages after its observations is what the freshness table shows;
 - freshness: the age of each stall's last observation sampled every minute, and the map's
   accuracy at any moment by that age (the belief relaxing toward the prior).
 
@@ -87,6 +92,8 @@ class PassResult:
     t_start: float
     t_end: float
     seconds: float
+    # The probe's true track (t, x_m, y_m) every 0.25 s: when it passed each stall.
+    track: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------ the world
@@ -249,8 +256,16 @@ def simulate_pass(spec: PassSpec, opt: FleetOptions) -> PassResult:
     with tempfile.TemporaryDirectory(prefix="parkagent-fleet-") as tmp:
         write_trip(Path(tmp), scene, frames, gps.lines, passed, meta)
         messages = replay_trip(find_trip(tmp)).messages
+    tt = np.arange(traj.t_start, traj.t_end, 0.25)
+    tx, ty = traj.at(tt)[:2]
     return PassResult(
-        spec, messages, passed, traj.t_start, traj.t_end, time.perf_counter() - t_wall
+        spec,
+        messages,
+        passed,
+        traj.t_start,
+        traj.t_end,
+        time.perf_counter() - t_wall,
+        np.column_stack([tt, tx, ty]),
     )
 
 
@@ -384,10 +399,10 @@ class FleetReport:
     verdicts: dict
     order_delta: float
     lines: list[str] = field(default_factory=list)
-    # The fused map scored only on stalls whose state did not change between the start of
-    # the segment that saw them and the end of the pass: what the pass could know (a car
-    # that left after the probe passed it is no fusion error). n (and ">= 3") -> _Counts.
-    unchanged: dict = field(default_factory=dict)
+    # The same fused judgements against the truth at the end of the pass, not at the moment
+    # the probe passed the stall: a car that came or went in between (up to a few minutes
+    # on a lot passed down and back) is counted as an error here. n (and ">= 3") -> _Counts.
+    at_end: dict = field(default_factory=dict)
 
     @property
     def target_met(self) -> bool:
@@ -405,6 +420,19 @@ AGE_BUCKETS = ((0, 5), (5, 15), (15, 30), (30, 60), (60, math.inf))
 
 def _age_label(lo: float, hi: float) -> str:
     return f">= {lo} min" if math.isinf(hi) else f"{lo}-{hi} min"
+
+
+def passed_at(track: np.ndarray | None, stall, t0: float, t1: float) -> float:
+    """When the probe passed the stall in [t0, t1]: its closest approach on the true track
+    to the stall's centre (the end of the span where there is no track)."""
+    if track is None or len(track) == 0:
+        return t1
+    w = (track[:, 0] >= t0) & (track[:, 0] <= t1)
+    if not w.any():
+        return t1
+    c = stall.polygon_m.mean(axis=0)
+    seg = track[w]
+    return float(seg[np.argmin(np.hypot(seg[:, 1] - c[0], seg[:, 2] - c[1])), 0])
 
 
 def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path) -> FleetReport:
@@ -444,7 +472,7 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
     results = sorted(results, key=lambda r: r.t_end)
     after_pass: dict[int, tuple[_Counts, _Counts]] = {}
     at3 = (_Counts(), _Counts())
-    unchanged: dict = {}
+    at_end: dict = {}
     at3_kind: dict[str, tuple[_Counts, _Counts]] = {}
     passes_of: dict[str, int] = {}
     by_age = {_age_label(*b): _Counts() for b in AGE_BUCKETS}
@@ -495,20 +523,21 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
                 continue
             n = passes_of.get(sid, 0) + 1
             passes_of[sid] = n
-            true_now = stalls[sid].occupied_at(r.t_end)
+            t_seen = passed_at(r.track, stalls[sid], seg_t0, seg_t1)
+            true_seen = stalls[sid].occupied_at(t_seen)
+            true_end = stalls[sid].occupied_at(r.t_end)
             fused = beliefs.p_at(sid, r.t_end) >= 0.5
             fc, sc = after_pass.setdefault(n, (_Counts(), _Counts()))
-            fc.add(true_now, fused)
-            if not any(seg_t0 < t <= r.t_end for iv in stalls[sid].occupied for t in iv):
-                for key in (n, ">= 3") if n >= 3 else (n,):
-                    unchanged.setdefault(key, _Counts()).add(true_now, fused)
+            fc.add(true_seen, fused)
+            for key in (n, ">= 3") if n >= 3 else (n,):
+                at_end.setdefault(key, _Counts()).add(true_end, fused)
             # The single pass is judged as evaluate does: the state over the segment.
             seg_truth = truth.occupied_at(sid, seg_t0, seg_t1)
             sc.add(bool(seg_truth), judged_single)
             if n >= 3:
                 kc = at3_kind.setdefault(stalls[sid].kind, (_Counts(), _Counts()))
                 for fc3, sc3 in (at3, kc):
-                    fc3.add(true_now, fused)
+                    fc3.add(true_seen, fused)
                     sc3.add(bool(seg_truth), judged_single)
     sample_until(t_last + 1.0)
     verdicts = dict(ing.session)
@@ -541,7 +570,7 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
         n_msgs,
         verdicts,
         delta,
-        unchanged=unchanged,
+        at_end=at_end,
     )
 
 
@@ -642,19 +671,21 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
                 f"  {'':<14} misregistered segments {kc.fit.misaligned_segments:.1f} of "
                 f"{kc.fit.segments}: share {_pct(ms.misaligned)}{conf}"
             )
-    L.append("accuracy of the fused map right after a stall's n-th pass (p >= 0.5 is occupied;")
-    L.append("truth at that moment), of the single pass's own judgement of the same stalls, and")
-    L.append("of the fused map on the stalls whose state did not change since the pass saw them:")
+    L.append("accuracy of the fused map right after a stall's n-th pass (p >= 0.5 is occupied),")
+    L.append("against the truth when the probe passed the stall; of the single pass's own")
+    L.append("judgement of the same stalls (the state over its segment, as evaluate counts); and")
+    L.append("of the fused map against the truth at the pass's end (a car that came or went after")
+    L.append("the probe passed it counts as an error there: that is freshness, below):")
     L.append(
         f"  {'passes':<7} {'occ':>5} {'TypeI':>7} {'free':>5} {'TypeII':>7}   "
-        f"{'single TypeI':>12} {'TypeII':>7}   {'unchanged TypeI':>15} {'TypeII':>7}"
+        f"{'single TypeI':>12} {'TypeII':>7}   {'at end TypeI':>12} {'TypeII':>7}"
     )
 
     def row(label, fused, single, same=None):
         a, b = fused.rates()
         c, d = single.rates()
         e, f = same.rates() if same is not None else (None, None)
-        tail = f"   {_pct(e):>15} {_pct(f):>7}" if same is not None else ""
+        tail = f"   {_pct(e):>12} {_pct(f):>7}" if same is not None else ""
         return (
             f"  {label:<7} {fused.occ:>5} {_pct(a):>7} {fused.free:>5} {_pct(b):>7}   "
             f"{_pct(c):>12} {_pct(d):>7}" + tail
@@ -662,10 +693,10 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
 
     for n in PASS_BUCKETS:
         if n in rep.after_pass:
-            L.append(row(str(n), *rep.after_pass[n], rep.unchanged.get(n)))
+            L.append(row(str(n), *rep.after_pass[n], rep.at_end.get(n)))
         else:
             L.append(f"  {n:<7} (no stall had {n} passes)")
-    L.append(row(">= 3", *rep.at_least_3, rep.unchanged.get(">= 3")))
+    L.append(row(">= 3", *rep.at_least_3, rep.at_end.get(">= 3")))
     for kind, (fused, single) in sorted(rep.at_least_3_by_kind.items()):
         L.append(row(">= 3", fused, single) + f"   ({kind})")
     L.append(
