@@ -53,9 +53,12 @@ class DetectParams:
     row_depth_parallel_m: float = 3.0
     row_depth_angled_m: float = 5.0
     # With a map: a point farther than this from every stall is not a parked car. It covers
-    # the GPS bias (up to ~2 m), the bumper overhang into the aisle (~0.5 m) and the
-    # radar's position error (~0.3 m).
-    map_margin_m: float = 3.0
+    # the GPS bias (this filter comes before the registration takes it out: a consumer
+    # receiver's bias wanders by ~1 m rms per axis, and across a row it reaches 3 m now and
+    # then - the simulator's own receiver does on some passes), the bumper overhang into
+    # the aisle (~0.5 m) and the radar's position error (~0.3 m). At 3 m the row's points
+    # were thrown away on such passes before anything could find the bias.
+    map_margin_m: float = 4.0
 
     # -- clustering (agent.detect.clustering) --------------------------------------------
     # Flat-kernel bandwidths from the seed paper's tuning: 2.0 m facing the narrow ends of
@@ -112,8 +115,10 @@ class DetectParams:
     # per axis), so that the pitch alias next to the true shift is in the search too.
     register_max_shift_m: float = 4.5
     # The lateral bias is as large as the along-row one; its estimate is rougher (cars
-    # park at varying depth), so it is clipped a little tighter.
-    register_max_lateral_m: float = 3.0
+    # park at varying depth), so it is clipped a little tighter - but not below what
+    # map_margin_m lets through (a 3 m clip left passes with a 3-4 m bias across the row
+    # registered short by a metre).
+    register_max_lateral_m: float = 4.0
     register_step_m: float = 0.05
     # Prior on the bias: a consumer GPS with SBAS has ~1 m rms per axis.
     register_prior_sigma_m: float = 1.0
