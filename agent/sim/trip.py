@@ -7,6 +7,7 @@ parameters) leaves the others' draws as they were.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,6 +25,7 @@ from agent.sim.radar_model import (
 )
 from agent.sim.scenes import Scene, SceneOptions, build_scene
 from agent.sim.writer import write_trip
+from agent.vehicle import SensorMount
 
 
 def _version() -> str:
@@ -59,12 +61,16 @@ def simulate(
     radar: RadarParams | None = None,
     bus: BusParams | None = None,
     gps: GpsParams | None = None,
+    sensors: tuple[SensorMount, ...] | None = None,
 ) -> SimResult:
-    """Runs the scene's models (no files)."""
+    """Runs the scene's models (no files). ``sensors``: another radar layout than the
+    probe's six (agent.sim.probe), written to the trip's vehicle.toml as well."""
     radar = radar or RadarParams()
     bus = bus or BusParams()
     gps = gps or GpsParams()
     scene = build_scene(scene_name, opt)
+    if sensors is not None:
+        scene.vehicle = dataclasses.replace(scene.vehicle, sensors=tuple(sensors))
     traj = scene.trajectory
     # The host's clock runs a constant few tens of ms off UTC (NTP-less or badly synced).
     clk = _rng(opt.seed, "clock")
@@ -126,9 +132,10 @@ def simulate_to_dir(
     radar: RadarParams | None = None,
     bus: BusParams | None = None,
     gps: GpsParams | None = None,
+    sensors: tuple[SensorMount, ...] | None = None,
 ) -> SimResult:
     """Simulates and writes the trip directory."""
-    res = simulate(scene_name, opt, radar, bus, gps)
+    res = simulate(scene_name, opt, radar, bus, gps, sensors)
     res.sizes = write_trip(
         Path(out_dir), res.scene, res.frames, res.gps.lines, res.passed, res.meta
     )

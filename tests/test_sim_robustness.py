@@ -1,0 +1,33 @@
+"""The robustness sweep's parts: another radar layout reaches the trip directory (its
+vehicle.toml and its CAN frames), and a trip of the commonest production layout is judged
+through the same pipeline (the full sweep is ``python -m agent.sim.robustness``)."""
+
+from __future__ import annotations
+
+from agent.replay import replay_trip
+from agent.sim.robustness import VARIANTS, format_table, run_one
+from agent.sim.scenes import SceneOptions
+from agent.sim.trip import simulate_to_dir
+from agent.trip import find_trip
+from agent.vehicle import load_vehicle
+
+
+def test_another_layout_is_simulated_and_written(tmp_path):
+    corner4 = VARIANTS["corner4"].sensors
+    simulate_to_dir("pilot", tmp_path, SceneOptions(seed=1), sensors=corner4)
+    trip = find_trip(tmp_path)
+    veh = load_vehicle(trip.vehicle)
+    assert [s.id for s in veh.sensors] == [0, 1, 4, 5]
+    assert {s.fov_deg for s in veh.sensors} == {150.0} and {s.range_m for s in veh.sensors} == {30.0}
+    res = replay_trip(trip, keep_results=True)
+    seen = {int(i) for seg, _, _ in res.pipeline.results for i in set(seg.points.sensor.tolist())}
+    assert seen and seen <= {0, 1, 4, 5}  # no side radar reports: none was mounted
+
+
+def test_the_four_corner_layout_is_judged_on_a_lot(tmp_path):
+    c = run_one("corner4", "lot", 301, tmp_path / "t")
+    t1, t2 = c.rates()
+    assert c.occupied > 40 and c.free > 15
+    assert t1 <= 0.05 and t2 <= 0.10
+    table = format_table({("corner4", "lot"): c})
+    assert "corner4" in table[1] and f"{c.occupied:>5}" in table[1]
