@@ -18,7 +18,8 @@ def test_another_layout_is_simulated_and_written(tmp_path):
     trip = find_trip(tmp_path)
     veh = load_vehicle(trip.vehicle)
     assert [s.id for s in veh.sensors] == [0, 1, 4, 5]
-    assert {s.fov_deg for s in veh.sensors} == {150.0} and {s.range_m for s in veh.sensors} == {30.0}
+    assert {s.fov_deg for s in veh.sensors} == {150.0}
+    assert {s.range_m for s in veh.sensors} == {30.0}
     res = replay_trip(trip, keep_results=True)
     seen = {int(i) for seg, _, _ in res.pipeline.results for i in set(seg.points.sensor.tolist())}
     assert seen and seen <= {0, 1, 4, 5}  # no side radar reports: none was mounted

@@ -106,7 +106,7 @@ def folded(chain: StallChain) -> StallChain:
 
 def chain_loglik(chain: StallChain, labels: list[bool], msgs: list[WindowMessage]) -> float:
     """log p(the stall's observations | the labels): a forward pass of the two-state chain,
-    started at its stationary occupancy."""
+    from its ``start`` (or its stationary occupancy)."""
     pi, rate = chain.prior, chain.rate_per_s
     p, t_prev, ll = (pi, None, 0.0) if chain.start is None else chain.start
     log, exp = math.log, math.exp
