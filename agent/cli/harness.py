@@ -72,6 +72,8 @@ from pathlib import Path
 
 from agent.can_frames import CAN_EFF_FLAG, split_key
 from agent.errors import InputError
+from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+from agent.interfaces.socketcan import SO_RCVBUFFORCE
 
 VM_HINT = (
     "this kernel has no CAN (vcan): run the harness inside the test VM, e.g. "
@@ -730,9 +732,9 @@ class FrameObserver(threading.Thread):
         super().__init__(name=f"observe-{channel}", daemon=True)
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         with contextlib.suppress(OSError):
-            self.sock.setsockopt(socket.SOL_SOCKET, 33, 16 << 20)  # SO_RCVBUFFORCE
-        self.sock.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS
-        self.sock.setsockopt(socket.SOL_SOCKET, 40, 1)  # SO_RXQ_OVFL
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 16 << 20)
+        self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
         # Error frames are not canplayer's; no error mask (the default is none).
         self.sock.bind((channel,))
         self.sock.settimeout(0.2)
@@ -756,10 +758,10 @@ class FrameObserver(threading.Thread):
                 continue
             t = None
             for level, kind, value in ancdata:
-                if level == socket.SOL_SOCKET and kind == 35:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
                     sec, nsec = struct.unpack("@qq", value[:16])
                     t = sec + nsec * 1e-9
-                elif level == socket.SOL_SOCKET and kind == 40:
+                elif level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
                     self.dropped = int.from_bytes(value[:4], "little")
             t = time.time() if t is None else t
             self.stamps.append(t)
