@@ -266,3 +266,30 @@ def test_the_rows_ends_tell_the_pitch_aliases_apart(bias, seed):
     other = bias - np.sign(bias) * 2.6  # the nearer alias
     assert abs(cut.diagnostics["registration"]["shift_along_m"] - other) < 0.3
     assert wrong(cut, truth) >= 3
+
+
+def test_coarse_lateral_profile_finds_a_row_that_crossed_the_path():
+    # A parallel row whose front the map puts 2 m right of the path; the GPS track runs 3 m
+    # right of the truth, so the cars' flanks come out 1 m LEFT of the path; deeper returns
+    # (the cars' ends, the kerb) lie beyond the flanks as the probe really saw them.
+    from agent.detect.matching import StallGeometry, coarse_lateral_profile
+
+    n = 12
+    s0 = np.arange(n) * 6.5
+    geo = StallGeometry(
+        side=-np.ones(n, int), s0=s0, s1=s0 + 6.5, front=np.full(n, 2.0), depth=np.full(n, 2.5)
+    )
+    rng = np.random.default_rng(3)
+    s_face = rng.uniform(0, n * 6.5, 600)
+    l_face = 1.0 + rng.normal(0, 0.15, 600)  # flanks: the leading edge
+    s_deep = rng.uniform(0, n * 6.5, 400)
+    l_deep = 1.0 - rng.uniform(0.5, 3.0, 400)  # deeper, away from the true path
+    ks, kv = coarse_lateral_profile(
+        np.concatenate([s_face, s_deep]), np.concatenate([l_face, l_deep]), geo, 5.0, 40.0
+    )
+    # the stalls' signed front (-2) must move to the flanks (+1): +3 m, within the band's
+    # half width (the registration that follows does the rest)
+    assert ks.size >= 2 and np.all(np.abs(kv - 3.0) <= 0.4), kv
+    # no points near any stall: no shift
+    ks0, kv0 = coarse_lateral_profile(np.array([500.0]), np.array([1.0]), geo, 5.0, 40.0)
+    assert kv0.tolist() == [0.0]

@@ -645,6 +645,95 @@ def register_lateral(
     return float(np.clip(np.mean(est), -max_shift_m, max_shift_m))
 
 
+def coarse_lateral_profile(
+    pt_s: np.ndarray,
+    pt_l: np.ndarray,
+    geo: StallGeometry,
+    max_shift_m: float,
+    window_m: float,
+    step_m: float = 0.1,
+    band_m: tuple[float, float] = (-0.5, 0.7),
+    aisle_m: float = 1.2,
+    min_support: int = 30,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A first lateral alignment of the map to the points, before anything is filtered or
+    assigned to a side by the map: knots (s, shift to add to the stalls' signed l).
+
+    A consumer receiver's bias can put the track metres across a row for a minute and then
+    wander back; where it exceeds the row's distance from the path, the biased path runs
+    through the parked cars and the map's row lies on the other side of it. Everything
+    that goes by the side of a stall (the map-margin filter, the per-side registration,
+    the view) then compares the cars with the wrong row. So the rows are first moved
+    across the path to where the points' faces are. The faces are a row's leading edge:
+    many returns in the band ``band_m`` around the front line (bumpers, flanks), few in
+    the ``aisle_m`` in front of it (the aisle or the lane is empty), however many come
+    from deeper (flanks seen at a slant, the cars behind). So a shift d scores the points
+    it puts in a stall's band minus those it puts in the aisle before it; a point lies in
+    stall k's band for d in [l - band_hi, l - band_lo], an interval, and the score over a
+    grid of ``step_m`` is exact interval counting. Per window of ``window_m`` along the
+    path the best shift wins (the smallest among equals) where it scores at least
+    ``min_support``; a running median of three smooths the windows. No side is assumed."""
+    if pt_s.size == 0 or geo.side.size == 0 or window_m <= 0:
+        return np.array([0.0]), np.array([0.0])
+    front_l = geo.side * geo.front
+    b0, b1 = band_m
+    left = geo.side > 0
+    # (weight, signed l of the zone's low and high edge): each stall's band, and the aisle
+    # strip in front of it (toward the path)
+    zones = (
+        (
+            1.0,
+            np.where(left, front_l + b0, front_l - b1),
+            np.where(left, front_l + b1, front_l - b0),
+        ),
+        (
+            -1.0,
+            np.where(left, front_l + b0 - aisle_m, front_l - b0),
+            np.where(left, front_l + b0, front_l - b0 + aisle_m),
+        ),
+    )
+    order = np.argsort(pt_s, kind="stable")
+    ss, ll = pt_s[order], pt_l[order]
+    a = np.searchsorted(ss, geo.s0, side="left")
+    b = np.searchsorted(ss, geo.s1, side="right")
+    cnt = np.maximum(b - a, 0)
+    if cnt.sum() == 0:
+        return np.array([0.0]), np.array([0.0])
+    k = np.repeat(np.arange(geo.side.size), cnt)
+    start = np.repeat(a, cnt)
+    idx = start + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    nbin = int(round(2 * max_shift_m / step_m)) + 1
+    s_min = float(ss[0])
+    nw = max(1, int(np.ceil((float(ss[-1]) - s_min) / window_m)))
+    w = np.minimum(((ss[idx] - s_min) / window_m).astype(np.int64), nw - 1)
+    diff = np.zeros((nw, nbin + 1))
+    for weight, lo, hi in zones:
+        d_lo, d_hi = ll[idx] - hi[k], ll[idx] - lo[k]
+        j0 = np.ceil((d_lo + max_shift_m) / step_m - 1e-9).astype(np.int64)
+        j1 = np.floor((d_hi + max_shift_m) / step_m + 1e-9).astype(np.int64)
+        j0, j1 = np.clip(j0, 0, nbin), np.clip(j1, -1, nbin - 1)
+        ok = j0 <= j1
+        np.add.at(diff, (w[ok], j0[ok]), weight)
+        np.add.at(diff, (w[ok], j1[ok] + 1), -weight)
+    score = np.cumsum(diff, axis=1)[:, :nbin]
+    grid = -max_shift_m + step_m * np.arange(nbin)
+    ks, kv = [], []
+    for i in range(nw):
+        best = score[i].max()
+        if best < min_support:
+            continue
+        cand = np.flatnonzero(score[i] == best)
+        kv.append(float(grid[cand[np.argmin(np.abs(grid[cand]))]]))
+        ks.append(s_min + (i + 0.5) * window_m)
+    if not ks:
+        return np.array([0.0]), np.array([0.0])
+    v = np.array(kv)
+    if v.size >= 3:
+        pad = np.concatenate([[v[0]], v, [v[-1]]])
+        v = np.median(np.stack([pad[:-2], pad[1:-1], pad[2:]]), axis=0)
+    return np.array(ks), v
+
+
 def _union(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
     out: list[list[float]] = []
     for a, b in sorted((min(a, b), max(a, b)) for a, b in intervals):

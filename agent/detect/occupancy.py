@@ -89,6 +89,30 @@ def _submap(stalls: StallMapUtm, idx: np.ndarray) -> StallMapUtm:
     )
 
 
+def _side_kinds(near_map: StallMapUtm | None, geo, params: DetectParams) -> dict[int, str]:
+    out = {}
+    for side in (1, -1):
+        kinds = [] if geo is None else [near_map.kinds[i] for i in np.flatnonzero(geo.side == side)]
+        out[side] = _majority(kinds, params.default_kind)
+    return out
+
+
+def _shift_stalls(stalls: StallMapUtm, frame: PathFrame, ks, kv) -> StallMapUtm:
+    """The stalls moved across the path by the lateral shift at their place along it."""
+    s_c, _ = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
+    t = frame.tangent_at(s_c)
+    move = np.interp(s_c, ks, kv)[:, None] * np.column_stack([-t[:, 1], t[:, 0]])
+    return StallMapUtm(
+        list(stalls.ids),
+        list(stalls.kinds),
+        [p + m for p, m in zip(stalls.polygons_m, move, strict=True)],
+        stalls.centers_m + move,
+        stalls.axis_long,
+        stalls.width_m,
+        stalls.length_m,
+    )
+
+
 def _majority(kinds: list[str], default: str) -> str:
     if not kinds:
         return default
@@ -127,10 +151,31 @@ def detect_segment(
         near_map = _submap(stall_map, idx)
         geo = matching.stall_geometry(near_map, frame)
         diag["stalls_near"] = int(idx.size)
-    side_kind = {}
-    for side in (1, -1):
-        kinds = [] if geo is None else [near_map.kinds[i] for i in np.flatnonzero(geo.side == side)]
-        side_kind[side] = _majority(kinds, params.default_kind)
+    side_kind = _side_kinds(near_map, geo, params)
+    # The rows moved across the path to the points' faces first (see
+    # matching.coarse_lateral_profile): a bias of metres across the row must not put the
+    # map's row on the wrong side of the path before anything looks at the points.
+    pre_s, pre_v = np.array([0.0]), np.array([0.0])  # the move made (none)
+    if geo is not None and params.prealign_window_m > 0:
+        pre = filter_points(pts, s_pt, l_pt, poses, None, side_kind, params)
+        ks, kv = matching.coarse_lateral_profile(
+            s_pt[pre.keep], l_pt[pre.keep], geo, params.prealign_max_m, params.prealign_window_m
+        )
+        # Only where a row would come near the path or cross it: short of that the sides
+        # are right, and the registration below takes the bias out finer than this does.
+        fronts = [
+            np.median(geo.front[geo.side == side]) for side in (1, -1) if (geo.side == side).any()
+        ]
+        moved = bool(fronts) and np.max(np.abs(kv)) >= min(fronts) - params.prealign_clearance_m
+        if moved:
+            pre_s, pre_v = ks, kv
+            near_map = _shift_stalls(near_map, frame, pre_s, pre_v)
+            geo = matching.stall_geometry(near_map, frame)
+            side_kind = _side_kinds(near_map, geo, params)
+        diag["prealign_left_m"] = {
+            "found": [round(float(kv.min()), 2), round(float(kv.max()), 2)],
+            "applied": bool(moved),
+        }
 
     # a. filters
     filt = filter_points(pts, s_pt, l_pt, poses, near_map, side_kind, params)
@@ -304,7 +349,8 @@ def detect_segment(
             0.0,
             params.register_max_lateral_m,
         )
-        rdiag["shift_left_m"] = round(d_left, 3)
+        # the whole lateral shift: the rows' first move (where it was made) and this one
+        rdiag["shift_left_m"] = round(d_left + float(np.median(pre_v)), 3)
         # the bias in world terms (east, north): its median over the pass, and at the
         # pass's last window (the best prior for the next segment, a few seconds later)
         for key, s_k, v_k in (
@@ -312,7 +358,8 @@ def detect_segment(
             ("bias_end_xy_m", float(kt[-1]), float(kv[-1])),
         ):
             t_k = frame.tangent_at(np.array([s_k]))[0]
-            b_xy = v_k * t_k + d_left * np.array([-t_k[1], t_k[0]])
+            l_k = d_left + float(np.interp(s_k, pre_s, pre_v))  # the rows' first move too
+            b_xy = v_k * t_k + l_k * np.array([-t_k[1], t_k[0]])
             rdiag[key] = [round(float(b_xy[0]), 3), round(float(b_xy[1]), 3)]
         # the path's direction there: an alias offset along the path, in world terms
         rdiag["tangent_end"] = [round(float(v), 5) for v in t_k]

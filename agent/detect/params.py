@@ -120,6 +120,13 @@ class DetectParams:
     # registered short by a metre).
     register_max_lateral_m: float = 4.0
     register_step_m: float = 0.05
+    # Before all that, the rows are moved across the path to the points' faces per window of
+    # this many metres of path, by up to prealign_max_m (matching.coarse_lateral_profile;
+    # 0: off): a receiver's bias can wander metres across a row within a pass.
+    prealign_window_m: float = 40.0
+    prealign_max_m: float = 5.0
+    # ... applied only where the shift brings a row's front within this of the path
+    prealign_clearance_m: float = 0.5
     # Prior on the bias: a consumer GPS with SBAS has ~1 m rms per axis.
     register_prior_sigma_m: float = 1.0
     # The bias (east, north, metres) known before this segment, e.g. from the previous
