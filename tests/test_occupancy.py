@@ -271,6 +271,15 @@ def test_a_large_lateral_bias_keeps_the_stalls_on_their_side():
     assert occ_n + free_n >= len(occ) - 1
     assert t1 + t2 == 0
     assert abs(res.diagnostics["registration"]["shift_left_m"] - (-2.2)) < 0.6
+    # the row came near the biased path: it was moved across first, and what the message
+    # places (cluster centres, gap ends) is still given in the map's frame, on the row
+    assert res.diagnostics["prealign_left_m"]["applied"]
+    ys = [c.center_xy[1] for c in res.clusters] + [
+        p[1] for g in res.gaps for p in (g.start_xy, g.end_xy)
+    ]
+    # the row's front (the side facing the path)
+    front_y = max(float(poly[:, 1].max()) for poly in m.polygons_m)
+    assert ys and all(abs(y - front_y) < 0.8 for y in ys), (ys, front_y)  # not 2.2 m off
 
 
 @pytest.mark.parametrize("bias, seed", [(1.3, 3), (-1.3, 4)])

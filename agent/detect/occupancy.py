@@ -158,7 +158,7 @@ def detect_segment(
     pre_s, pre_v = np.array([0.0]), np.array([0.0])  # the move made (none)
     if geo is not None and params.prealign_window_m > 0:
         pre = filter_points(pts, s_pt, l_pt, poses, None, side_kind, params)
-        ks, kv = matching.coarse_lateral_profile(
+        found_s, found_v = matching.coarse_lateral_profile(
             s_pt[pre.keep], l_pt[pre.keep], geo, params.prealign_max_m, params.prealign_window_m
         )
         # Only where a row would come near the path or cross it: short of that the sides
@@ -166,15 +166,16 @@ def detect_segment(
         fronts = [
             np.median(geo.front[geo.side == side]) for side in (1, -1) if (geo.side == side).any()
         ]
-        moved = bool(fronts) and np.max(np.abs(kv)) >= min(fronts) - params.prealign_clearance_m
+        near_path = min(fronts) - params.prealign_clearance_m if fronts else np.inf
+        moved = bool(np.max(np.abs(found_v)) >= near_path)
         if moved:
-            pre_s, pre_v = ks, kv
+            pre_s, pre_v = found_s, found_v
             near_map = _shift_stalls(near_map, frame, pre_s, pre_v)
             geo = matching.stall_geometry(near_map, frame)
             side_kind = _side_kinds(near_map, geo, params)
         diag["prealign_left_m"] = {
-            "found": [round(float(kv.min()), 2), round(float(kv.max()), 2)],
-            "applied": bool(moved),
+            "found": [round(float(found_v.min()), 2), round(float(found_v.max()), 2)],
+            "applied": moved,
         }
 
     # a. filters
@@ -515,6 +516,19 @@ def detect_segment(
             )
     diag["clusters"] = len(clusters)
     diag["gaps"] = len(gaps_out)
+    if np.any(pre_v != 0.0):
+        # Gaps and clusters were placed in the frame of the rows as first moved across the
+        # path; the messages give them in the map's own.
+        def back(p: tuple[float, float]) -> tuple[float, float]:
+            s_p = frame.project(p[0], p[1])[0]
+            d = _shift_xy(frame, s_p, 0.0, np.interp(s_p, pre_s, pre_v))[0]
+            return (float(p[0] - d[0]), float(p[1] - d[1]))
+
+        clusters = [dataclasses.replace(c, center_xy=back(c.center_xy)) for c in clusters]
+        gaps_out = [
+            dataclasses.replace(g, start_xy=back(g.start_xy), end_xy=back(g.end_xy))
+            for g in gaps_out
+        ]
     return SegmentResult(stalls_out, gaps_out, clusters, diag)
 
 
