@@ -27,8 +27,7 @@ def test_another_layout_is_simulated_and_written(tmp_path):
 
 def test_the_four_corner_layout_is_judged_on_a_lot(tmp_path):
     c = run_one("corner4", "lot", 301, tmp_path / "t")
-    t1, t2 = c.rates()
-    assert c.occupied > 40 and c.free > 15
-    assert t1 <= 0.05 and t2 <= 0.10
+    assert c.occupied_observed > 40 and c.free_observed > 15
+    assert c.type1 <= 0.05 and c.type2 <= 0.10
     table = format_table({("corner4", "lot"): c})
-    assert "corner4" in table[1] and f"{c.occupied:>5}" in table[1]
+    assert "corner4" in table[1] and f"{c.occupied_observed:>5}" in table[1]

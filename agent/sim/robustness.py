@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.evaluate import Counts
 from agent.vehicle import SensorMount
 
 
@@ -87,28 +88,9 @@ VARIANTS = {
 SCENES = ("lot", "street")
 
 
-@dataclass
-class Counts:
-    occupied: int = 0
-    occupied_judged_free: int = 0
-    free: int = 0
-    free_judged_occupied: int = 0
-
-    def add(self, other: Counts) -> None:
-        self.occupied += other.occupied
-        self.occupied_judged_free += other.occupied_judged_free
-        self.free += other.free
-        self.free_judged_occupied += other.free_judged_occupied
-
-    def rates(self) -> tuple[float | None, float | None]:
-        return (
-            self.occupied_judged_free / self.occupied if self.occupied else None,
-            self.free_judged_occupied / self.free if self.free else None,
-        )
-
-
 def run_one(variant: str, scene: str, seed: int, out_dir: Path) -> Counts:
-    """Simulates one trip under the variant into ``out_dir``, replays and evaluates it."""
+    """Simulates one trip under the variant into ``out_dir``, replays and evaluates it:
+    its stall counts as ``parkagent evaluate`` makes them."""
     from agent.evaluate import evaluate_messages
     from agent.io.truth import load_truth
     from agent.replay import replay_trip
@@ -153,25 +135,21 @@ def run(
     progress: Callable[[str], None] | None = None,
 ) -> dict[tuple[str, str], Counts]:
     """(variant, scene) -> pooled counts over the seeds."""
-    tasks = [(v, sc, s, str(root)) for v in variants for sc in SCENES for s in seeds]
-    out: dict[tuple[str, str], Counts] = {}
-    if jobs > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    from agent.study.parallel import run_tasks
 
-        pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
-        results = pool.map(_job, tasks)
-    else:
-        pool = None
-        results = map(_job, tasks)
-    try:
-        for k, (v, sc, s, c) in enumerate(results, 1):
-            out.setdefault((v, sc), Counts()).add(c)
-            if progress:
-                progress(f"[{k}/{len(tasks)}] {v} {sc} seed {s}")
-    finally:
-        if pool is not None:
-            pool.shutdown()
+    tasks = [(v, sc, s, str(root)) for v in variants for sc in SCENES for s in seeds]
+    done = 0
+
+    def on_done() -> None:  # results come in the tasks' order
+        nonlocal done
+        v, sc, s, _ = tasks[done]
+        done += 1
+        if progress:
+            progress(f"[{done}/{len(tasks)}] {v} {sc} seed {s}")
+
+    out: dict[tuple[str, str], Counts] = {}
+    for v, sc, _, c in run_tasks(_job, tasks, jobs, on_done):
+        out.setdefault((v, sc), Counts()).add(c)
     return out
 
 
@@ -182,8 +160,10 @@ def _pct(x: float | None) -> str:
 def format_table(res: dict[tuple[str, str], Counts]) -> list[str]:
     lines = [f"  {'variant':<10} {'scene':<7} {'occ':>5} {'Type I':>7} {'free':>5} {'Type II':>7}"]
     for (v, sc), c in res.items():
-        a, b = c.rates()
-        lines.append(f"  {v:<10} {sc:<7} {c.occupied:>5} {_pct(a):>7} {c.free:>5} {_pct(b):>7}")
+        lines.append(
+            f"  {v:<10} {sc:<7} {c.occupied_observed:>5} {_pct(c.type1):>7} "
+            f"{c.free_observed:>5} {_pct(c.type2):>7}"
+        )
     return lines
 
 

@@ -57,7 +57,9 @@ def _load(task: tuple):
     return load_trip(Path(d), role=spec.role, sim=sim, detect_params=params)
 
 
-def _run(fn, tasks: list, jobs: int, on_done: Callable[[], None] | None) -> list:
+def run_tasks(fn, tasks: list, jobs: int, on_done: Callable[[], None] | None = None) -> list:
+    """``fn`` over ``tasks`` in forked worker processes (in this one for ``jobs == 1``),
+    results in the tasks' order; ``on_done`` after each result, in that order."""
     ctx = _fork_context() if jobs > 1 and len(tasks) > 1 else None
     out = []
     if ctx is None:
@@ -78,7 +80,7 @@ def _run(fn, tasks: list, jobs: int, on_done: Callable[[], None] | None) -> list
 
 def load_trips(tasks: list[tuple], jobs: int, on_done=None) -> list:
     """Tasks ("dir", path, params) or ("spec", (TripSpec, dir), params) -> StudyTrips."""
-    return _run(_load, tasks, jobs, on_done)
+    return run_tasks(_load, tasks, jobs, on_done)
 
 
 class DetectorPool:
@@ -104,7 +106,7 @@ class DetectorPool:
         global _TRIPS
         _TRIPS = self.trips
         try:
-            res = _run(_detect, [tasks[i] for i in todo], self.jobs, on_done)
+            res = run_tasks(_detect, [tasks[i] for i in todo], self.jobs, on_done)
         finally:
             _TRIPS = []
         for i, r in zip(todo, res, strict=True):
