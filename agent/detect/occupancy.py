@@ -516,18 +516,21 @@ def detect_segment(
             )
     diag["clusters"] = len(clusters)
     diag["gaps"] = len(gaps_out)
-    if np.any(pre_v != 0.0):
+    if np.any(pre_v != 0.0) and (clusters or gaps_out):
         # Gaps and clusters were placed in the frame of the rows as first moved across the
-        # path; the messages give them in the map's own.
-        def back(p: tuple[float, float]) -> tuple[float, float]:
-            s_p = frame.project(p[0], p[1])[0]
-            d = _shift_xy(frame, s_p, 0.0, np.interp(s_p, pre_s, pre_v))[0]
-            return (float(p[0] - d[0]), float(p[1] - d[1]))
-
-        clusters = [dataclasses.replace(c, center_xy=back(c.center_xy)) for c in clusters]
+        # path; the messages give them in the map's own (all of them in one projection).
+        p = np.array(
+            [c.center_xy for c in clusters] + [e for g in gaps_out for e in (g.start_xy, g.end_xy)],
+            float,
+        )
+        s_p = frame.project(p[:, 0], p[:, 1])[0]
+        p = p - _shift_xy(frame, s_p, 0.0, np.interp(s_p, pre_s, pre_v))
+        q = [(float(x), float(y)) for x, y in p]
+        n = len(clusters)
+        clusters = [dataclasses.replace(c, center_xy=q[i]) for i, c in enumerate(clusters)]
         gaps_out = [
-            dataclasses.replace(g, start_xy=back(g.start_xy), end_xy=back(g.end_xy))
-            for g in gaps_out
+            dataclasses.replace(g, start_xy=q[n + 2 * i], end_xy=q[n + 2 * i + 1])
+            for i, g in enumerate(gaps_out)
         ]
     return SegmentResult(stalls_out, gaps_out, clusters, diag)
 
@@ -582,4 +585,5 @@ def _shift_xy(frame: PathFrame, s, along, left) -> np.ndarray:
     s = np.atleast_1d(np.asarray(s, float))
     t = frame.tangent_at(s)
     along = np.broadcast_to(np.asarray(along, float), s.shape)
-    return along[:, None] * t + left * np.column_stack([-t[:, 1], t[:, 0]])
+    left = np.broadcast_to(np.asarray(left, float), s.shape)
+    return along[:, None] * t + left[:, None] * np.column_stack([-t[:, 1], t[:, 0]])
