@@ -13,7 +13,7 @@ def persistent_reference(xy: np.ndarray, expected: float, face_m: float, params)
     """Every pair's distance: a point is persistent with at least k others within r."""
     r = params.persistence_radius_m
     around = expected * np.pi * r * r / (0.6 * max(face_m, 0.5))
-    k = max(2, int(np.ceil(params.persistence_fraction * around)))
+    k = max(params.persistence_min_neighbours, int(np.ceil(params.persistence_fraction * around)))
     d = xy[:, None, :] - xy[None, :, :]
     n = (d[:, :, 0] ** 2 + d[:, :, 1] ** 2 <= r * r).sum(axis=1) - 1
     return n >= k
@@ -21,9 +21,10 @@ def persistent_reference(xy: np.ndarray, expected: float, face_m: float, params)
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("expected", [5.0, 60.0, 400.0])
-def test_persistent_matches_brute_force(seed, expected):
+@pytest.mark.parametrize("floor", [1, 2])
+def test_persistent_matches_brute_force(seed, expected, floor):
     rng = np.random.default_rng(seed)
-    params = DetectParams()
+    params = DetectParams(persistence_min_neighbours=floor)
     # dense car faces, sparse ghosts, exact duplicates, and a grid of points exactly r apart
     faces = rng.normal(0, [0.6, 0.3], (1500, 2)) + rng.integers(0, 8, (1500, 1)) * [2.65, 0]
     ghosts = rng.uniform([-5, -5], [25, 8], (300, 2))
@@ -40,3 +41,17 @@ def test_persistent_small_inputs():
     params = DetectParams()
     assert persistent(np.zeros((0, 2)), 10.0, 1.8, params).shape == (0,)
     assert not persistent(np.array([[1.0, 2.0]]), 10.0, 1.8, params).any()
+
+
+def test_a_sparse_flank_is_kept_and_a_lone_return_dropped():
+    # A parallel car's flank as two side radars alone report it: a return every ~0.45 m
+    # along 4.5 m, 5 cm across; and one return 3 m from anything.
+    params = DetectParams()
+    flank = np.column_stack([np.arange(10) * 0.45, np.tile([0.0, 0.05], 5)])
+    lone = np.array([[10.0, 3.0]])
+    ok = persistent(np.concatenate([flank, lone]), 13.6, 4.5, params)
+    assert ok[:10].all()
+    assert not ok[10]
+    # with a floor of two others, the flank's two ends would go (each has one neighbour)
+    two = persistent(flank, 13.6, 4.5, DetectParams(persistence_min_neighbours=2))
+    assert not two[0] and not two[-1] and two[1:-1].all()

@@ -172,7 +172,7 @@ def persistent(xy: np.ndarray, expected: float, face_m: float, params: DetectPar
         return np.zeros(0, dtype=bool)
     r = params.persistence_radius_m
     around = expected * np.pi * r * r / (0.6 * max(face_m, 0.5))
-    k = max(2, int(np.ceil(params.persistence_fraction * around)))
+    k = max(params.persistence_min_neighbours, int(np.ceil(params.persistence_fraction * around)))
     # Only "at least k others within r" is asked, and on a dense row almost every point has
     # far more. Two points in one square cell of side r / sqrt(2) are within r of each
     # other (the margin covers rounding), so a point whose cell holds k others or more

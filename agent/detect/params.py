@@ -85,9 +85,15 @@ class DetectParams:
     # Persistence: a parked car is reported cycle after cycle at nearly the same place, so
     # each of its points has many others within persistence_radius_m; a ghost or a stray
     # return has none. A point with fewer neighbours than persistence_fraction of what a
-    # car's point has (at least 2) is dropped before clustering (see clustering).
+    # car's point has, or than persistence_min_neighbours, is dropped before clustering
+    # (see clustering). The floor is one: a radar that sees a car only now and
+    # then (two side radars alone, a fast pass) gives a car's flank a return every half
+    # metre or so, and "two others within 0.5 m" dropped a quarter of them, which left
+    # voids inside the cars that the split then read as free kerb (robustness sweep,
+    # side2 street: Type I 71 % -> 27 %). A return with no other near it is still dropped.
     persistence_radius_m: float = 0.5
     persistence_fraction: float = 0.1
+    persistence_min_neighbours: int = 1
     # A stretch along the row with no return at all, longer than void_spacings times the
     # mean spacing of a car's returns (and than min_void_m), is free space even inside a
     # mean-shift cluster: the cluster is split there (see clustering.split_at_voids).
