@@ -7,18 +7,16 @@ same as with a serial receiver.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import queue
 import socket
-import threading
 import time
-from collections import Counter
 from datetime import datetime
 
 import numpy as np
 
 from agent.gps.fixes import Fixes
+from agent.interfaces.reconnecting import ReconnectingReader
 
 
 def tpv_to_fixes(reports: list[dict], t_host: list[float]) -> Fixes:
@@ -52,45 +50,21 @@ def tpv_to_fixes(reports: list[dict], t_host: list[float]) -> Fixes:
     )
 
 
-class GpsdReader(threading.Thread):
+class GpsdReader(ReconnectingReader):
     def __init__(self, host: str, port: int, out: queue.Queue, reopen_s: float = 1.0):
-        super().__init__(name=f"gpsd-{host}:{port}", daemon=True)
+        super().__init__(f"gpsd-{host}:{port}", reopen_s)
         self.host, self.port = host, port
         self.out = out
-        self.reopen_s = reopen_s
-        self.counts: Counter = Counter()
-        self.connected = threading.Event()
-        self.last_error: str | None = None
-        self._halt = threading.Event()
 
-    def stop(self) -> None:
-        self._halt.set()
-
-    def run(self) -> None:
-        while not self._halt.is_set():
-            try:
-                sock = socket.create_connection((self.host, self.port), timeout=2.0)
-                sock.sendall(b'?WATCH={"enable":true,"json":true};\n')
-                sock.settimeout(0.2)
-            except OSError as e:
-                self.counts["open_failed"] += 1
-                self.last_error = f"{type(e).__name__}: {e}"
-                self._halt.wait(self.reopen_s)
-                continue
-            self.connected.set()
-            self.counts["opened"] += 1
-            try:
-                self._read(sock)
-            except OSError as e:
-                self.counts["read_failed"] += 1
-                self.last_error = f"{type(e).__name__}: {e}"
-            finally:
-                self.connected.clear()
-                with contextlib.suppress(OSError):
-                    sock.close()
-            if not self._halt.is_set():
-                self.counts["reconnects"] += 1
-                self._halt.wait(self.reopen_s)
+    def _open(self) -> socket.socket:
+        sock = socket.create_connection((self.host, self.port), timeout=2.0)
+        try:
+            sock.sendall(b'?WATCH={"enable":true,"json":true};\n')
+            sock.settimeout(0.2)
+        except OSError:
+            sock.close()
+            raise
+        return sock
 
     def _read(self, sock: socket.socket) -> None:
         buf = b""

@@ -8,58 +8,31 @@ node is gone) is closed and reopened with a back-off until it comes back.
 
 from __future__ import annotations
 
-import contextlib
 import queue
-import threading
 import time
-from collections import Counter
+
+from agent.interfaces.reconnecting import ReconnectingReader
 
 MAX_LINE = 256  # NMEA allows 82 characters; a longer run without a newline is garbage
 
 
-class SerialGpsReader(threading.Thread):
+class SerialGpsReader(ReconnectingReader):
+    # pyserial's SerialException is an OSError; a bad baud rate is a ValueError at open
+    open_errors = (OSError, ValueError)
+
     def __init__(
         self, device: str, baud: int, out: queue.Queue, reopen_s: float = 1.0, batch_s: float = 0.05
     ):
-        super().__init__(name=f"gps-{device}", daemon=True)
+        super().__init__(f"gps-{device}", reopen_s)
         self.device = device
         self.baud = baud
         self.out = out
-        self.reopen_s = reopen_s
         self.batch_s = batch_s
-        self.counts: Counter = Counter()
-        self.connected = threading.Event()
-        self.last_error: str | None = None
-        self._halt = threading.Event()
 
-    def stop(self) -> None:
-        self._halt.set()
-
-    def run(self) -> None:
+    def _open(self):
         import serial
 
-        while not self._halt.is_set():
-            try:
-                port = serial.Serial(self.device, self.baud, timeout=self.batch_s)
-            except (serial.SerialException, OSError, ValueError) as e:
-                self.counts["open_failed"] += 1
-                self.last_error = f"{type(e).__name__}: {e}"
-                self._halt.wait(self.reopen_s)
-                continue
-            self.counts["opened"] += 1
-            self.connected.set()
-            try:
-                self._read(port)
-            except (serial.SerialException, OSError) as e:
-                self.counts["read_failed"] += 1
-                self.last_error = f"{type(e).__name__}: {e}"
-            finally:
-                self.connected.clear()
-                with contextlib.suppress(Exception):
-                    port.close()
-            if not self._halt.is_set():
-                self.counts["reconnects"] += 1
-                self._halt.wait(self.reopen_s)
+        return serial.Serial(self.device, self.baud, timeout=self.batch_s)
 
     def _read(self, port) -> None:
         buf = b""
