@@ -29,6 +29,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from agent.errors import InputError
+from agent.io.atomic import fsync_dir, write_atomic
 
 DEFAULT_BLOCK = 32
 MAGIC = "parkagent-seq/1"
@@ -40,14 +41,6 @@ def default_state_dir() -> Path:
     if env:
         return Path(env.split(":")[0])
     return Path("/var/lib/parkagent")
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _safe_name(vehicle_id: str) -> str:
@@ -96,7 +89,7 @@ class SeqCounter:
         if not self.dir.is_dir():
             self.dir.mkdir(mode=0o700, parents=True, exist_ok=True)
             if self.fsync:
-                _fsync_dir(self.dir.parent)
+                fsync_dir(self.dir.parent)
         lock = self.dir / f"{_safe_name(self.vehicle_id)}.lock"
         self._lock_fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o600)
         try:
@@ -130,20 +123,8 @@ class SeqCounter:
         )
 
     def _reserve(self, upto: int) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
         data = f"{MAGIC} {quote(self.vehicle_id, safe='')} {upto}\n".encode()
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view) :]
-            if self.fsync:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, self.path)
-        if self.fsync:
-            _fsync_dir(self.dir)
+        write_atomic(self.path, data, mode=0o600, fsync=self.fsync)
         self._reserved = upto
         self.reservations += 1
 

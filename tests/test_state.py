@@ -76,7 +76,7 @@ def test_leftover_temp_file_from_a_crash_is_harmless(tmp_path):
     with SeqCounter(tmp_path, "v", block=2) as c:
         c.next()
         path = c.path
-    path.with_name(path.name + ".tmp").write_text("half")
+    path.with_name(f".{path.name}.tmp").write_text("half")  # write_atomic's temporary
     with SeqCounter(tmp_path, "v", block=2) as c:
         assert c.next() == 3
 

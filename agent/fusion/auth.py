@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac as hmac_mod
-import os
 import re
 import secrets
 import tomllib
@@ -39,6 +38,7 @@ from pathlib import Path
 import msgpack
 
 from agent.errors import InputError
+from agent.io.atomic import write_atomic
 
 FIELD = "hmac"
 MIN_KEY_BYTES = 16
@@ -148,14 +148,8 @@ def keys_to_toml(keys: dict[str, bytes]) -> str:
 def write_keys(path: str | Path, keys: dict[str, bytes]) -> None:
     """Atomically, readable by the owner only (these are secrets)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(keys_to_toml(keys))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        write_atomic(path, keys_to_toml(keys).encode("utf-8"), mode=0o600)
     except OSError as e:
         raise InputError(path, f"cannot write: {e.strerror}") from None
 

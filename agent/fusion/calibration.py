@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -56,6 +55,7 @@ import numpy as np
 
 from agent.errors import InputError
 from agent.fusion.belief import Markov, Measurement, StallModel
+from agent.io.atomic import write_atomic
 
 SCHEMA = "parkagent.calibration/1"
 COUNT_KEYS = ("occupied_observed", "occupied_judged_free", "free_observed", "free_judged_occupied")
@@ -704,9 +704,7 @@ def write_calibration(path: str | Path, cal: Calibration) -> None:
     path = Path(path)
     doc = cal.to_dict()
     text = to_toml(doc) if path.suffix == ".toml" else json.dumps(doc, indent=1) + "\n"
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
+        write_atomic(path, text.encode("utf-8"))
     except OSError as e:
         raise InputError(path, f"cannot write: {e.strerror}") from None

@@ -19,12 +19,12 @@ collection: ``schema``, ``t`` and ``t_utc`` (the map's time), ``stalls_observed`
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable, Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 
 from agent.fusion.belief import Belief, StallModel
+from agent.io.atomic import write_atomic
 
 SCHEMA = "parkagent.fusedmap/1"
 
@@ -110,10 +110,4 @@ def dumps(doc: dict) -> bytes:
 
 def write_geojson(path: str | Path, doc: dict) -> None:
     """Atomically: a reader (a web server serving the file) never sees half a map."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(dumps(doc))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(path, dumps(doc))

@@ -37,20 +37,13 @@ from pathlib import Path
 import msgpack
 
 from agent.errors import InputError, SkipCounter
+from agent.io.atomic import fsync_dir
 from agent.messages import encode
 
 DEFAULT_FILE_BYTES = 1 << 20  # 1 MiB: a few hundred messages, cheap to delete
 DEFAULT_MAX_BYTES = 64 << 20  # 64 MiB: days of driving at one message per segment
 _NAME = re.compile(r"^spool-(\d{12,})(?:-(\d+))?\.msgpack$")
 LOCK_NAME = ".lock"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _sort_key(path: Path) -> tuple[int, int]:
@@ -108,7 +101,7 @@ class SpoolSink:
         if not self.directory.is_dir():
             self.directory.mkdir(mode=0o700, parents=True, exist_ok=True)
             if self.fsync:
-                _fsync_dir(self.directory.parent)
+                fsync_dir(self.directory.parent)
         self._lock_fd = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o600)
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -177,7 +170,7 @@ class SpoolSink:
             except FileExistsError:
                 n += 1  # same first seq as an older file (replays, tests): keep both
         if self.fsync:
-            _fsync_dir(self.directory)
+            fsync_dir(self.directory)
         self._fd, self._path, self._size = fd, path, 0
         self._sizes[path] = 0
 
