@@ -55,3 +55,25 @@ def test_a_sparse_flank_is_kept_and_a_lone_return_dropped():
     # with a floor of two others, the flank's two ends would go (each has one neighbour)
     two = persistent(flank, 13.6, 4.5, DetectParams(persistence_min_neighbours=2))
     assert not two[0] and not two[-1] and two[1:-1].all()
+
+
+def test_the_points_a_car_gives_follow_the_doppler_speed_not_the_fixes_wander():
+    # The same pass with fixes 0.25 m noisier: summed fix to fix, the path (and so the
+    # speed) would grow by half and the expected count fall by a third.
+    import dataclasses
+
+    from agent.detect.clustering import expected_points_per_car
+    from agent.detect.synthetic import Row, six_srr_vehicle, synth_segment
+
+    veh = six_srr_vehicle()
+    seg = synth_segment([Row(1, "perpendicular", 10.0, 10, 2.5, [True] * 10, "A")], 0.0, 40.0)
+    rng = np.random.default_rng(1)
+    p = seg.poses
+    noisy = dataclasses.replace(
+        p, x_m=p.x_m + rng.normal(0, 0.25, len(p)), y_m=p.y_m + rng.normal(0, 0.25, len(p))
+    )
+    a = expected_points_per_car(seg.points, p, veh, 1, 1.8, 2.5)
+    b = expected_points_per_car(seg.points, noisy, veh, 1, 1.8, 2.5)
+    assert a > 0 and abs(b - a) < 1e-9 * a
+    no_speed = dataclasses.replace(noisy, speed_mps=np.full(len(p), np.nan))
+    assert expected_points_per_car(seg.points, no_speed, veh, 1, 1.8, 2.5) < 0.8 * a

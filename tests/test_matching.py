@@ -213,7 +213,9 @@ def test_a_standing_probe_does_not_outweigh_the_row():
     use = np.ones(12, bool)
     t = np.linspace(0, 20, 50)
     s_path = np.linspace(0, 50, 50)
-    p = DetectParams()
+    # the weighting under test, with the prior held at 1 m (a wider one lets each window
+    # follow its own points more, the pole's included)
+    p = DetectParams(register_prior_sigma_m=1.0)
     _, kv, _ = matching.register_along_path(pts, side, geo, use, s_path, t, p, pt_w=w)
     # still worth 30 points at a stall's edge: it tugs its window a little
     assert np.all(np.abs(kv - bias) < 0.5)

@@ -58,7 +58,7 @@ def test_the_bias_and_the_stalls_are_carried_on():
     # the single-prior fields: decayed to this segment's start, the spread grown
     rho = np.exp(-30.0 / params.register_bias_tau_s)
     assert params.register_prior_xy == pytest.approx((1.2 * rho, -0.4 * rho))
-    assert mem.registration_sd_m < params.register_prior_xy_sigma_m < 1.0
+    assert mem.registration_sd_m < params.register_prior_xy_sigma_m < params.register_prior_sigma_m
     prior = dict(h.stall_prior)
     # kept off certainty (an earlier judgement errs now and then), a little turnover
     assert 0.85 < prior["A"] < 0.9 and 0.1 < prior["B"] < 0.15
@@ -116,11 +116,13 @@ def test_a_second_pass_with_a_bias_past_half_a_pitch():
     def wrong(res):
         return sum(1 for s in res.stalls if s.occupied != truth[s.id])
 
+    # a receiver of 1 m rms: the prior that makes the nearer alias the likelier one
+    base = DetectParams(register_prior_sigma_m=1.0)
     mem = RegistrationMemory()
-    r1 = detect_segment(s1, VEHICLE, m, mem.params_for(s1))
+    r1 = detect_segment(s1, VEHICLE, m, mem.params_for(s1, base))
     mem.update(s1, r1)
     assert wrong(r1) == 0
-    p2 = mem.params_for(s2)
+    p2 = mem.params_for(s2, base)
     r2 = detect_segment(s2, VEHICLE, m, p2)
     assert abs(r2.diagnostics["registration"]["shift_along_m"] - 1.6) < 0.3
     assert wrong(r2) == 0
@@ -200,7 +202,8 @@ def test_the_measured_change_weighs_the_last_passs_aliases():
         turn = Segment(1, ProjectedPoints.empty(), poses.take((t >= 5.5) & (t < 25.0)), "turn")
         mem.update(turn, SegmentResult(diagnostics={"registration": {"points_used": 0}}))
         later = Segment(2, ProjectedPoints.empty(), poses.take(t >= 25.0), "end")
-        hs = mem.params_for(later).register_hypotheses
+        # the bias process of a 1 m rms receiver (the figures above are its)
+        hs = mem.params_for(later, DetectParams(register_prior_sigma_m=1.0)).register_hypotheses
         return {bool(h.prior_xy[0] > 1.5): h.weight for h in hs}  # True: the 2.9 m alias
 
     held = weights(0.0)

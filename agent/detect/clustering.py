@@ -50,7 +50,13 @@ def expected_points_per_car(
     duration = float(poses.t[-1] - poses.t[0]) if len(poses) >= 2 else 0.0
     if duration <= 0:
         return 0.0
-    path = float(np.sum(np.hypot(np.diff(poses.x_m), np.diff(poses.y_m))))
+    # The distance driven from the receiver's Doppler speed: summed from fix to fix, the
+    # fixes' white noise (0.25 m at 10 Hz) adds 60 % to it at 4 m/s, more when slower.
+    speed = np.asarray(poses.speed_mps, float)
+    if np.isfinite(speed).all():
+        path = float(np.sum(0.5 * (speed[1:] + speed[:-1]) * np.diff(poses.t)))
+    else:
+        path = float(np.sum(np.hypot(np.diff(poses.x_m), np.diff(poses.y_m))))
     v = max(path / duration, 0.5)  # a probe creeping at walking pace still moves
     total = 0.0
     for s in sensors_facing(vehicle, side):

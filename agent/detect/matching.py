@@ -787,7 +787,7 @@ def judge(
         )
         # enough returns, and spread across the stall as a car's face spreads them (a
         # bollard or a sign in front of an empty stall is one spot)
-        ref = max(0.25 * n_car.get(side, 0.0), 1.0)
+        ref = max(params.support_points_fraction * n_car.get(side, 0.0), 1.0)
         a, b = s0 + edge * ext, s1 - edge * ext
         nb = max(1, int(round((b - a) / _COVER_BIN_M)))
         hit = np.unique(np.clip(((pt_s[inside] - a) / (b - a) * nb).astype(int), 0, nb - 1))

@@ -3,6 +3,11 @@ out. Pure: no files, no clocks, no threads.
 
 The steps (each in its own module, with its physics there):
 
+0. each sensor's cycles kept one per 0.1 m of travel: a creeping or standing probe repeats
+   itself from the same place (agent.detect.thinning); and the track placed from the
+   receiver's velocity held to its fixes, every detection moved with its pose, so that the
+   fixes' noise and the bias's faster drift do not scatter and smear the cars' returns
+   (agent.geo.track_smoothing);
 a. filters: drop moving objects, ghosts, points off the rows (agent.detect.filters);
 b. split by side of the path (the sign of l in the path frame, agent.detect.pathframe):
    "adjacent along the row" is per row, and the two sides are two rows;
@@ -35,10 +40,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.detect import clustering, grouped, margins, matching, observed
+from agent.detect import clustering, grouped, margins, matching, observed, thinning
 from agent.detect.filters import filter_points
 from agent.detect.params import DetectParams, RegistrationHypothesis
 from agent.detect.pathframe import PathFrame
+from agent.geo import track_smoothing
 from agent.io.stallmap import StallMapUtm
 from agent.points import Segment
 from agent.vehicle import VehicleConfig
@@ -133,6 +139,21 @@ def detect_segment(
     if len(poses) < 2:
         diag["skipped"] = "fewer than two poses"
         return SegmentResult(diagnostics=diag)
+    # 0. the cycles a creeping or standing probe repeated from the same place (thinning)
+    cycles = thinning.keep_by_travel(pts.t, pts.sensor, poses, params.min_cycle_travel_m)
+    if not cycles.all():
+        pts = pts.take(np.flatnonzero(cycles))
+    diag["points_repeated"] = int((~cycles).sum())
+    # 0'. the track from the integrated velocity held to the fixes, every detection moved
+    # with the pose it was placed from (agent.geo.track_smoothing)
+    if params.track_window_s > 0:
+        sx, sy = track_smoothing.smoothed_positions(poses, params.track_window_s)
+        pts = dataclasses.replace(
+            pts,
+            x_m=pts.x_m + np.interp(pts.t, poses.t, sx - poses.x_m),
+            y_m=pts.y_m + np.interp(pts.t, poses.t, sy - poses.y_m),
+        )
+        poses = dataclasses.replace(poses, x_m=sx, y_m=sy)
     frame = PathFrame.from_poses(poses)
     diag["path_m"] = round(frame.length_m, 1)
     s_pt, l_pt = frame.project(pts.x_m, pts.y_m)

@@ -26,6 +26,15 @@ class RegistrationHypothesis:
 
 @dataclass(frozen=True)
 class DetectParams:
+    # -- thinning (agent.detect.thinning) ------------------------------------------------
+    # Each sensor's cycles are kept one per this much travel: creeping or standing, the
+    # radars repeat what they said from the same place. 0 keeps every cycle.
+    min_cycle_travel_m: float = 0.1
+    # -- the track (agent.geo.track_smoothing) -------------------------------------------
+    # The fixes' offset from the integrated velocity, averaged over this many seconds,
+    # places the track: the fix-to-fix noise and the bias's faster drift are taken out of
+    # where the detections lie. 0 places them from the raw fixes.
+    track_window_s: float = 30.0
     # -- filters (agent.detect.filters) --------------------------------------------------
     # A parked car has no ground speed. The radar's DynProp can call it "moving" (or a
     # passing car "stationary") when the ego-motion compensation is off, so both the flag
@@ -69,7 +78,7 @@ class DetectParams:
     default_kind: str = "perpendicular"  # the kind of a row when there is no map
     # A cluster of fewer points than this fraction of what one parked car yields in a pass
     # (see clustering.expected_points_per_car) is clutter: a pole, a sign, a ghost.
-    min_cluster_fraction: float = 0.15
+    min_cluster_fraction: float = 0.09
     min_cluster_points: int = 4  # and never fewer than this
     # A pole or a sign is one point in space; a parked car's returns spread along its face
     # (>= 1.5 m). A piece of a cluster (see split_at_voids) shorter than this along the row
@@ -92,13 +101,13 @@ class DetectParams:
     # voids inside the cars that the split then read as free kerb (robustness sweep,
     # side2 street: Type I 71 % -> 27 %). A return with no other near it is still dropped.
     persistence_radius_m: float = 0.5
-    persistence_fraction: float = 0.1
+    persistence_fraction: float = 0.06
     persistence_min_neighbours: int = 1
     # A stretch along the row with no return at all, longer than void_spacings times the
     # mean spacing of a car's returns (and than min_void_m), is free space even inside a
     # mean-shift cluster: the cluster is split there (see clustering.split_at_voids).
     min_void_m: float = 0.5
-    void_spacings: float = 5.0
+    void_spacings: float = 8.0
 
     # -- margins (agent.detect.margins) ---------------------------------------------------
     # The soft margin in its nu form: at most this fraction of the two clusters' points may
@@ -133,8 +142,12 @@ class DetectParams:
     prealign_max_m: float = 5.0
     # ... applied only where the shift brings a row's front within this of the path
     prealign_clearance_m: float = 0.5
-    # Prior on the bias: a consumer GPS with SBAS has ~1 m rms per axis.
-    register_prior_sigma_m: float = 1.0
+    # Prior on the bias: a consumer GPS with SBAS has ~1 m rms per axis, and 1.5-3 m under
+    # trees and beside buildings; the prior must not be narrower than the receivers it
+    # meets, or a bias past half a pitch is judged a pitch off with confidence. (The
+    # simulator's receivers draw 0.5-1.5 m; over 136 lots and pilots of other seeds and
+    # the robustness sweep, 16 had a segment judged a stall off with 1.0, 13 with 1.5.)
+    register_prior_sigma_m: float = 1.5
     # The bias (east, north, metres) known before this segment, e.g. from the previous
     # segment's registration (agent.detect.memory): the prior's mean, and its standard
     # deviation (None: register_prior_sigma_m).
@@ -201,6 +214,8 @@ class DetectParams:
     # few decimetres over the stall's edge (position noise, a registration a few
     # decimetres off).
     support_core_fraction: float = 0.5
+    # full support: at least this fraction of the points one car gives (clustering)
+    support_points_fraction: float = 0.15
     gap_threshold: float = 0.55
     gap_weight: float = 8.0
     support_weight: float = 3.0
