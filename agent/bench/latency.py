@@ -13,9 +13,12 @@ a time (in a car they close tens of seconds apart, the worker idle in between).
 The segments are those the agent's own front end closes on simulated trips: the first 10
 minutes of the long loop (lot rows and a street, ~3,000 points each) and a pass along a
 lot with its back rows at 1 mph (up to ~30,000 points: the slow pass gives the most points a
-segment gets). One more is made from the largest: its points resampled to 50,000 (each
-extra point a copy of one of them moved by 5 cm of noise: what a denser radar would
-report), the biggest segment the target speaks of.
+segment gets). One more is made from each trip's largest: its points resampled to 50,000
+(each extra point a copy of one of them moved by 5 cm of noise: what a denser radar would
+report), the biggest segment the target speaks of. The slow pass's repeats the same
+places cycle after cycle, and the detector keeps one cycle per 0.1 m of travel
+(agent.detect.thinning); the loop's is driven at speed, where no cycle repeats another, and
+all of its points are worked.
 """
 
 from __future__ import annotations
@@ -114,20 +117,24 @@ def child(args: dict, emit) -> None:
     from agent.messages import MessageWriter
     from agent.pipeline import SegmentProcessor
 
-    runs = []  # (processor, projection, segment)
+    runs = []  # (processor, projection, segment, the trip's name)
+    n_max = int(args.get("densify_to") or 0)
     for trip_dir in args["trips"]:
         segs, proj, vehicle, stall_map = _segments(trip_dir)
         if not segs:
             continue
         proc = SegmentProcessor(vehicle, stall_map)
-        runs.extend((proc, proj, s) for s in segs)
+        name = Path(trip_dir).name
+        runs.extend((proc, proj, s, name) for s in segs)
+        # each trip's largest segment made denser: from the slow pass, its cycles repeat
+        # the same places (the detector thins them); from the loop at speed, every cycle
+        # is a new place and all 50,000 points are worked (a radar in cluster mode)
+        big = max(segs, key=lambda s: len(s.points))
+        if n_max > len(big.points):
+            runs.append((proc, proj, densified(big, n_max), name))
     if not runs:
         emit({"kind": "result", "samples": []})
         return
-    n_max = int(args.get("densify_to") or 0)
-    proc, proj, big = max(runs, key=lambda r: len(r[2].points))
-    if n_max > len(big.points):
-        runs.append((proc, proj, densified(big, n_max)))
     load = _LiveLoad(args["live_trip"]) if args.get("live_trip") else None
 
     work: queue.Queue = queue.Queue()
@@ -150,7 +157,7 @@ def child(args: dict, emit) -> None:
     th.start()
     samples = []
     for _ in range(int(args.get("repeats", 1))):
-        for proc, proj, seg in runs:
+        for proc, proj, seg, name in runs:
             work.put((proc, proj, seg, time.perf_counter()))
             next_step = time.perf_counter()
             while True:
@@ -161,7 +168,9 @@ def child(args: dict, emit) -> None:
                     if load is not None:
                         load.step()
                     next_step += LIVE_STEP_S
-            samples.append({"points": n, "latency_s": lat, "cpu_s": cpu, "reason": why})
+            samples.append(
+                {"points": n, "latency_s": lat, "cpu_s": cpu, "reason": why, "trip": name}
+            )
     work.put(None)
     th.join()
     emit({"kind": "result", "samples": samples, "live_steps": load.steps if load else 0})

@@ -351,7 +351,7 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         trips, live, n_max, repeats = [t10, slow], (shipped[0] if shipped else t10), 50_000, 2
         rep.line(
             "    segments: the long loop's first 10 minutes, a lot pass with back rows at 1 mph, "
-            "and its largest segment resampled to 50,000 points; each twice"
+            "and each one's largest segment resampled to 50,000 points; each twice"
         )
     if not trips:
         rep.line("    no trips")
@@ -381,6 +381,11 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         sel = [x for x in samples if lo <= x["points"] <= hi]
         if sel:
             row(f"{lo:,}-{hi:,}", sel)
+    for trip in sorted({x.get("trip", "") for x in samples if x["reason"] == "densified"}):
+        # the resampled segments one by one: a slow pass's (thinned) and one at speed
+        label = "1 mph" if "1mph" in trip else ("at speed" if "min" in trip else trip)
+        sel = [x for x in samples if x["reason"] == "densified" and x.get("trip") == trip]
+        row(f"50k, {label}"[:16], sel)
     w = latency.summarize(samples)
     c = latency.summarize(samples, key="cpu_s")
     if w["n"]:

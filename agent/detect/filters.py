@@ -105,17 +105,13 @@ def near_face(s: np.ndarray, absl: np.ndarray, window_m: float = 20.0) -> np.nda
     return np.interp(s, centres, q)
 
 
-def filter_points(
-    points: ProjectedPoints,
-    s: np.ndarray,
-    left: np.ndarray,
-    poses: Poses,
-    stalls: StallMapUtm | None,
-    side_kind: dict[int, str],
-    params: DetectParams,
+def point_filters(
+    points: ProjectedPoints, left: np.ndarray, poses: Poses, params: DetectParams
 ) -> FilterResult:
-    """``s``, ``left``: the points in the path frame. ``side_kind``: the parking kind per
-    side (+1 left, -1 right), for the depth of a row."""
+    """The tests that look at each point alone (its motion, the radar's confidence, the
+    probe's turning, its distance from the path): the same whatever the map says, so a
+    detection that runs the row filter twice (before and after the rows' first lateral
+    move) runs these once."""
     n = len(points)
     keep = np.ones(n, dtype=bool)
     removed: dict[str, int] = {}
@@ -142,17 +138,54 @@ def filter_points(
     absl = np.abs(left)
     drop("next to the path", absl < params.min_lateral_m)
     drop("beyond radar range", absl > params.max_lateral_m)
+    return FilterResult(keep, removed)
+
+
+def row_filter(
+    base: FilterResult,
+    points: ProjectedPoints,
+    s: np.ndarray,
+    left: np.ndarray,
+    stalls: StallMapUtm | None,
+    side_kind: dict[int, str],
+    params: DetectParams,
+) -> FilterResult:
+    """``base`` (point_filters' result) and the points off the rows: far from every stall
+    with a map, behind the row's nearest face without one. ``base`` is not changed."""
+    keep = base.keep.copy()
+    removed = dict(base.removed)
+    n = len(points)
+    absl = np.abs(left)
     if stalls is not None and len(stalls):
         near = near_a_stall(np.column_stack([points.x_m, points.y_m]), stalls, params.map_margin_m)
-        drop("far from every stall", ~near)
+        mask, reason = ~near, "far from every stall"
     else:
-        beyond = np.zeros(n, dtype=bool)
+        mask = np.zeros(n, dtype=bool)
         for side in (1, -1):
             sel = np.flatnonzero(keep & (np.sign(left) == side))
             if sel.size < 10:
                 continue
             face = near_face(s[sel], absl[sel])
             depth = params.row_depth(side_kind.get(side, params.default_kind))
-            beyond[sel] = absl[sel] > face + depth
-        drop("behind the row", beyond)
+            mask[sel] = absl[sel] > face + depth
+        reason = "behind the row"
+    hit = keep & mask
+    removed[reason] = int(hit.sum())
+    keep[hit] = False
     return FilterResult(keep, removed)
+
+
+def filter_points(
+    points: ProjectedPoints,
+    s: np.ndarray,
+    left: np.ndarray,
+    poses: Poses,
+    stalls: StallMapUtm | None,
+    side_kind: dict[int, str],
+    params: DetectParams,
+) -> FilterResult:
+    """``s``, ``left``: the points in the path frame. ``side_kind``: the parking kind per
+    side (+1 left, -1 right), for the depth of a row. Both stages: point_filters, then
+    row_filter."""
+    base = point_filters(points, left, poses, params)
+    return row_filter(base, points, s, left, stalls, side_kind, params)

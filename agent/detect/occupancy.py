@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.detect import clustering, grouped, margins, matching, observed, thinning
-from agent.detect.filters import filter_points
+from agent.detect.filters import point_filters, row_filter
 from agent.detect.params import DetectParams, RegistrationHypothesis
 from agent.detect.pathframe import PathFrame
 from agent.geo import track_smoothing
@@ -173,12 +173,14 @@ def detect_segment(
         geo = matching.stall_geometry(near_map, frame)
         diag["stalls_near"] = int(idx.size)
     side_kind = _side_kinds(near_map, geo, params)
+    # a. filters, first the tests of each point alone (the rows' filter follows the move)
+    by_point = point_filters(pts, l_pt, poses, params)
     # The rows moved across the path to the points' faces first (see
     # matching.coarse_lateral_profile): a bias of metres across the row must not put the
     # map's row on the wrong side of the path before anything looks at the points.
     pre_s, pre_v = np.array([0.0]), np.array([0.0])  # the move made (none)
     if geo is not None and params.prealign_window_m > 0:
-        pre = filter_points(pts, s_pt, l_pt, poses, None, side_kind, params)
+        pre = row_filter(by_point, pts, s_pt, l_pt, None, side_kind, params)
         found_s, found_v = matching.coarse_lateral_profile(
             s_pt[pre.keep], l_pt[pre.keep], geo, params.prealign_max_m, params.prealign_window_m
         )
@@ -199,8 +201,8 @@ def detect_segment(
             "applied": moved,
         }
 
-    # a. filters
-    filt = filter_points(pts, s_pt, l_pt, poses, near_map, side_kind, params)
+    # a. (cont.) the rows' filter, against the map as moved
+    filt = row_filter(by_point, pts, s_pt, l_pt, near_map, side_kind, params)
     keep = filt.keep
     diag["removed"] = filt.removed
     diag["points_kept"] = int(keep.sum())
