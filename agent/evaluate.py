@@ -26,6 +26,23 @@ class Counts:
         for k, v in asdict(other).items():
             setattr(self, k, getattr(self, k) + v)
 
+    def count(self, truth_occupied: bool, judged_occupied: bool) -> None:
+        """One stall's judgement against its truth."""
+        if truth_occupied:
+            self.occupied_observed += 1
+            self.occupied_judged_free += not judged_occupied
+        else:
+            self.free_observed += 1
+            self.free_judged_occupied += judged_occupied
+
+    @property
+    def observed(self) -> int:
+        return self.occupied_observed + self.free_observed
+
+    @property
+    def errors(self) -> int:
+        return self.occupied_judged_free + self.free_judged_occupied
+
     @property
     def type1(self) -> float | None:
         n = self.occupied_observed

@@ -127,14 +127,14 @@ def test_scoring_a_perfect_detector(tmp_path):
     assert rep.verdicts == {"accepted": rep.passes} and rep.messages == rep.passes
     fused_errors = 0
     for n, (fused, single) in rep.after_pass.items():
-        assert single.occ_err == single.free_err == 0, n
-        fused_errors += fused.occ_err + fused.free_err
+        assert single.occupied_judged_free == single.free_judged_occupied == 0, n
+        fused_errors += fused.errors
     # Even with perfect judgements the fused map can lag: a car that arrived a minute
     # after a pass that saw the stall free is, one pass later, weighed against a belief
     # that has had no time to decay. Rare, but not impossible.
-    n_samples = sum(f.occ + f.free for f, _ in rep.after_pass.values())
+    n_samples = sum(f.observed for f, _ in rep.after_pass.values())
     assert fused_errors <= 0.01 * n_samples
-    assert rep.target_met and rep.at_least_3[0].occ > 0
+    assert rep.target_met and rep.at_least_3[0].occupied_observed > 0
     assert rep.order_delta < 1e-9
     assert (tmp_path / "map.geojson").exists() and (tmp_path / "fusion.sqlite").exists()
     assert rep.ages_s and min(rep.ages_s) >= 0
@@ -147,9 +147,9 @@ def test_scoring_counts_single_pass_errors(tmp_path):
     # The 4th lot pass misjudges two stalls.
     rep = fuse_and_score(_results({lot[3]: {"A-003", "B-007"}}), CAL, OPT, tmp_path / "b")
     fused, single = rep.after_pass[4]
-    assert single.occ_err + single.free_err == 2  # the detector's two errors are counted
+    assert single.errors == 2  # the detector's two errors are counted
     f0, _ = base.after_pass[4]
-    assert fused.occ_err + fused.free_err <= f0.occ_err + f0.free_err + 2
+    assert fused.errors <= f0.errors + 2
 
 
 def test_passed_at_is_the_closest_approach_within_the_segment():
@@ -183,8 +183,8 @@ def test_scoring_against_the_truth_when_the_probe_passed(tmp_path):
         r.track = np.array([[t_seen, 0.0, 0.0]])
     rep = fuse_and_score(slow, CAL, OPT, tmp_path)
     seen, end = rep.at_least_3[0], rep.at_end[">= 3"]
-    assert seen.occ + seen.free == end.occ + end.free > 0  # the same judgements
-    n = seen.occ + seen.free
-    assert seen.occ_err + seen.free_err <= 0.01 * n
-    assert end.occ_err + end.free_err >= seen.occ_err + seen.free_err + 5
-    assert sum(c.occ + c.free for k, c in rep.at_end.items() if k != ">= 3") > 0
+    assert seen.observed == end.observed > 0  # the same judgements
+    n = seen.observed
+    assert seen.errors <= 0.01 * n
+    assert end.errors >= seen.errors + 5
+    assert sum(c.observed for k, c in rep.at_end.items() if k != ">= 3") > 0

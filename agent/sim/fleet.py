@@ -51,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.evaluate import Counts
+
 # Places: scene name, the stalls option (lot: per row; street: total), the kind.
 PLACES = {
     "lot": {"stalls": 22, "kind": "perpendicular"},
@@ -362,37 +364,16 @@ def calibrate(opt: FleetOptions, pool, work: Path):
 # ------------------------------------------------------------------------ scoring
 
 
-class _Counts:
-    __slots__ = ("occ", "occ_err", "free", "free_err")
-
-    def __init__(self) -> None:
-        self.occ = self.occ_err = self.free = self.free_err = 0
-
-    def add(self, truth: bool, judged: bool) -> None:
-        if truth:
-            self.occ += 1
-            self.occ_err += not judged
-        else:
-            self.free += 1
-            self.free_err += judged
-
-    def rates(self) -> tuple[float | None, float | None]:
-        return (
-            self.occ_err / self.occ if self.occ else None,
-            self.free_err / self.free if self.free else None,
-        )
-
-
 def _pct(x: float | None) -> str:
     return "    -" if x is None else f"{100 * x:5.1f}%"
 
 
 @dataclass
 class FleetReport:
-    after_pass: dict  # n -> (_Counts fused, _Counts single-pass)
+    after_pass: dict  # n -> (Counts fused, Counts single-pass)
     at_least_3: tuple
-    at_least_3_by_kind: dict  # kind -> (_Counts fused, _Counts single-pass)
-    by_age: dict  # bucket label -> _Counts
+    at_least_3_by_kind: dict  # kind -> (Counts fused, Counts single-pass)
+    by_age: dict  # bucket label -> Counts
     ages_s: list
     passes: int
     messages: int
@@ -401,16 +382,16 @@ class FleetReport:
     lines: list[str] = field(default_factory=list)
     # The same fused judgements against the truth at the end of the pass, not at the moment
     # the probe passed the stall: a car that came or went in between (up to a few minutes
-    # on a lot passed down and back) is counted as an error here. n (and ">= 3") -> _Counts.
+    # on a lot passed down and back) is counted as an error here. n (and ">= 3") -> Counts.
     at_end: dict = field(default_factory=dict)
 
     @property
     def target_met(self) -> bool:
-        t1, t2 = self.at_least_3[0].rates()
+        t1, t2 = self.at_least_3[0].type1, self.at_least_3[0].type2
         r3 = self.after_pass.get(3)
         ok = t1 is not None and t2 is not None and t1 <= 0.03 and t2 <= 0.03
         if r3 is not None:
-            a, b = r3[0].rates()
+            a, b = r3[0].type1, r3[0].type2
             ok = ok and a is not None and b is not None and a <= 0.03 and b <= 0.03
         return ok
 
@@ -470,12 +451,12 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
     ing = Ingestor(store, keys, beliefs, set(ids), max_future_s=None)
     next_seq = dict.fromkeys(keys, 1)
     results = sorted(results, key=lambda r: r.t_end)
-    after_pass: dict[int, tuple[_Counts, _Counts]] = {}
-    at3 = (_Counts(), _Counts())
+    after_pass: dict[int, tuple[Counts, Counts]] = {}
+    at3 = (Counts(), Counts())
     at_end: dict = {}
-    at3_kind: dict[str, tuple[_Counts, _Counts]] = {}
+    at3_kind: dict[str, tuple[Counts, Counts]] = {}
     passes_of: dict[str, int] = {}
-    by_age = {_age_label(*b): _Counts() for b in AGE_BUCKETS}
+    by_age = {_age_label(*b): Counts() for b in AGE_BUCKETS}
     ages: list[float] = []
     n_obs = 0
     t_first = results[0].t_end if results else 0.0
@@ -495,7 +476,7 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
                 judged = beliefs.p_at(sid, sample_t) >= 0.5
                 for lo, hi in AGE_BUCKETS:
                     if lo * 60 <= age < hi * 60:
-                        by_age[_age_label(lo, hi)].add(st.occupied_at(sample_t), judged)
+                        by_age[_age_label(lo, hi)].count(st.occupied_at(sample_t), judged)
                         break
             sample_t += opt.sample_s
 
@@ -527,18 +508,18 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
             true_seen = stalls[sid].occupied_at(t_seen)
             true_end = stalls[sid].occupied_at(r.t_end)
             fused = beliefs.p_at(sid, r.t_end) >= 0.5
-            fc, sc = after_pass.setdefault(n, (_Counts(), _Counts()))
-            fc.add(true_seen, fused)
+            fc, sc = after_pass.setdefault(n, (Counts(), Counts()))
+            fc.count(true_seen, fused)
             for key in (n, ">= 3") if n >= 3 else (n,):
-                at_end.setdefault(key, _Counts()).add(true_end, fused)
+                at_end.setdefault(key, Counts()).count(true_end, fused)
             # The single pass is judged as evaluate does: the state over the segment.
             seg_truth = truth.occupied_at(sid, seg_t0, seg_t1)
-            sc.add(bool(seg_truth), judged_single)
+            sc.count(bool(seg_truth), judged_single)
             if n >= 3:
-                kc = at3_kind.setdefault(stalls[sid].kind, (_Counts(), _Counts()))
+                kc = at3_kind.setdefault(stalls[sid].kind, (Counts(), Counts()))
                 for fc3, sc3 in (at3, kc):
-                    fc3.add(true_seen, fused)
-                    sc3.add(bool(seg_truth), judged_single)
+                    fc3.count(true_seen, fused)
+                    sc3.count(bool(seg_truth), judged_single)
     sample_until(t_last + 1.0)
     verdicts = dict(ing.session)
     write_geojson(
@@ -682,12 +663,13 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
     )
 
     def row(label, fused, single, same=None):
-        a, b = fused.rates()
-        c, d = single.rates()
-        e, f = same.rates() if same is not None else (None, None)
+        a, b = fused.type1, fused.type2
+        c, d = single.type1, single.type2
+        e, f = (same.type1, same.type2) if same is not None else (None, None)
         tail = f"   {_pct(e):>12} {_pct(f):>7}" if same is not None else ""
         return (
-            f"  {label:<7} {fused.occ:>5} {_pct(a):>7} {fused.free:>5} {_pct(b):>7}   "
+            f"  {label:<7} {fused.occupied_observed:>5} {_pct(a):>7} "
+            f"{fused.free_observed:>5} {_pct(b):>7}   "
             f"{_pct(c):>12} {_pct(d):>7}" + tail
         )
 
@@ -713,10 +695,12 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
         L.append("accuracy of the map at any moment, by that age (the belief decays to the prior):")
         L.append(f"  {'age':<10} {'occ':>6} {'TypeI':>7} {'free':>6} {'TypeII':>7}")
         for label, c in rep.by_age.items():
-            if c.occ + c.free == 0:
+            if c.occupied_observed + c.free_observed == 0:
                 continue
-            t1, t2 = c.rates()
-            L.append(f"  {label:<10} {c.occ:>6} {_pct(t1):>7} {c.free:>6} {_pct(t2):>7}")
+            L.append(
+                f"  {label:<10} {c.occupied_observed:>6} {_pct(c.type1):>7} "
+                f"{c.free_observed:>6} {_pct(c.type2):>7}"
+            )
     L.append(
         f"order independence: the same observations fused in a random order differ by at "
         f"most {rep.order_delta:.1e} in p"
