@@ -214,6 +214,29 @@ def test_no_pose_before_the_first_heading():
     assert len(track.extend(go)) == 5
 
 
+def test_creeping_from_the_start_gets_a_first_heading_from_the_fixes():
+    # 1 mph north from the start, the course over ground noise (drifting anywhere), the
+    # fixes 0.1 m apart and jittering by decimetres: after 5 m of chord, north.
+    rng = np.random.default_rng(4)
+    n = 300  # 30 s, 13 m
+    t = T0 + np.arange(n) / 10.0
+    y = Y0 + 0.45 * (t - T0) + rng.normal(0, 0.2, n)
+    x = X0 + rng.normal(0, 0.2, n)
+    crawl = fixes_from_grid(t, x, y, 0.45, heading_rad=rng.uniform(-math.pi, math.pi, n))
+    track = PoseTrack(PROJ)
+    p = track.extend(crawl)
+    assert 0 < len(p) < n and track.skips.counts[R_NO_HEADING] == n - len(p)
+    assert p.t[0] - T0 == pytest.approx(5.0 / 0.45, abs=3.0)
+    assert np.allclose(p.heading_rad, p.heading_rad[0])  # then held
+    assert abs(p.heading_rad[0] - math.pi / 2) < math.radians(6)
+    # standing with the same jitter for a minute: no chord of 5 m, no heading
+    still = fixes_from_grid(
+        T0 + np.arange(600) / 10.0, X0 + rng.normal(0, 0.2, 600), Y0 + rng.normal(0, 0.2, 600),
+        0.05, heading_rad=rng.uniform(-math.pi, math.pi, 600),
+    )  # fmt: skip
+    assert len(PoseTrack(PROJ).extend(still)) == 0
+
+
 def test_gga_only_heading_and_speed_from_displacement():
     n = 40
     t = T0 + np.arange(n) / 10.0

@@ -78,6 +78,10 @@ class DetectParams:
     default_kind: str = "perpendicular"  # the kind of a row when there is no map
     # A cluster of fewer points than this fraction of what one parked car yields in a pass
     # (see clustering.expected_points_per_car) is clutter: a pole, a sign, a ghost.
+    # (This fraction and persistence_fraction, void_spacings and support_points_fraction
+    # were tuned while that count took the speed from the fixes, 1.6 times too fast at
+    # 4 m/s through their noise: 0.15, 0.1, 5 and 0.25 then, divided or multiplied by 1.6
+    # when it took the Doppler speed, so that a car at the defaults is judged as before.)
     min_cluster_fraction: float = 0.09
     min_cluster_points: int = 4  # and never fewer than this
     # A pole or a sign is one point in space; a parked car's returns spread along its face

@@ -19,6 +19,12 @@ across +-pi, so that linear interpolation between two poses never spins the wron
      (position noise of 0.3-1 m is larger than the distance moved). Holding is right
      because a car cannot turn on the spot: its heading changes only as it moves, by at
      most distance / minimum turning radius, and most low-speed time is standing still.
+  5. A probe that creeps from the start (below ``min_speed_mps`` before any good heading:
+     a 1 mph search along a lot) would have nothing to hold and place no detection at all.
+     Its first heading is the chord of the fixes once it is ``slow_start_baseline_m`` long
+     (5 m: the fixes' noise of a few decimetres at both ends is then a few degrees),
+     driven at ``slow_start_min_speed_mps`` or faster (a chord that took longer is the
+     bias's drift and the noise of a standing receiver, not motion); then it is held.
   Before the first good heading a fix gives no pose (there is no way to place a detection
   without the heading); such fixes are counted in ``skips``.
 - Speed: the fix's speed over ground, else the displacement between consecutive fixes.
@@ -75,6 +81,8 @@ class PoseTrack:
         max_gap_s: float = 1.0,
         min_speed_mps: float = 1.0,
         heading_baseline_m: float = 2.0,
+        slow_start_baseline_m: float = 5.0,
+        slow_start_min_speed_mps: float = 0.2,
     ):
         self.projection = projection
         self.antenna_x_m = float(antenna_x_m)
@@ -83,6 +91,8 @@ class PoseTrack:
         self.max_gap_s = max_gap_s
         self.min_speed_mps = min_speed_mps
         self.heading_baseline_m = heading_baseline_m
+        self.slow_start_baseline_m = slow_start_baseline_m
+        self.slow_start_min_speed_mps = slow_start_min_speed_mps
         self.skips = SkipCounter()
         # Retained poses: rows t, x, y, heading, speed in a growable buffer, [start, end).
         self._buf = np.empty((5, 1024))
@@ -183,17 +193,26 @@ class PoseTrack:
             if fast:
                 self._anchor = (t, x, y)
                 return h_course
+            if math.isnan(self._last_h):  # creeping from the start (see 5.)
+                return self._chord(
+                    t, x, y, self.slow_start_baseline_m, self.slow_start_min_speed_mps
+                )
             return self._last_h
         # No course at all: the chord from the anchor, once long enough.
+        return self._chord(t, x, y, self.heading_baseline_m, self.min_speed_mps)
+
+    def _chord(self, t: float, x: float, y: float, baseline_m: float, min_speed_mps: float):
+        """The direction from the anchor fix once the chord is ``baseline_m`` long and was
+        driven at ``min_speed_mps`` or faster (else the held heading, maybe nan)."""
         if self._anchor is None:
             self._anchor = (t, x, y)
             return self._last_h
         t0, x0, y0 = self._anchor
-        if t - t0 > self.heading_baseline_m / self.min_speed_mps:
+        if t - t0 > baseline_m / min_speed_mps:
             # Too slow for a chord (or a gap in the fixes): start a new one from here.
             self._anchor = (t, x, y)
             return self._last_h
-        if math.hypot(x - x0, y - y0) >= self.heading_baseline_m:
+        if math.hypot(x - x0, y - y0) >= baseline_m:
             self._anchor = (t, x, y)
             return math.atan2(y - y0, x - x0)
         return self._last_h
