@@ -67,17 +67,26 @@ def test_without_registration_half_a_pitch_of_bias_is_wrong():
 
 
 def test_beyond_half_a_pitch_the_prior_decides():
-    """A bias of 2.2 m is one 2.6 m pitch minus 0.4 m: a row of equal stalls is explained
-    as well by either, so the points alone register it as -0.4 m (the smaller shift).
-    The bias known from an earlier segment, given as the prior, picks the right one."""
+    """A bias of 2.2 m is one 2.6 m pitch minus 0.4 m: inside a row of equal stalls either
+    explains the points as well, so where the row's ends do not speak (the stretch
+    compared stops inside the row) the points alone register it as -0.4 m (the smaller
+    shift). The bias known from an earlier segment, given as the prior, picks the right
+    one; and so do the row's ends where they are seen (the end car a pitch past the row
+    under the wrong alias)."""
     occ = [True, True, True, False, True, True, False, True, True, True]
     rows = [Row(1, "perpendicular", 10.0, len(occ), 2.5, occ, "A")]
     seg = synth_segment(rows, 0.0, 45.0, seed=11, gps_bias_xy=(2.2, 0.0))
     m, truth = stall_map(rows)
-    alone = detect_segment(seg, VEHICLE, m, DetectParams())
+    inside = DetectParams(register_row_end_m=-2.0)
+    alone = detect_segment(seg, VEHICLE, m, inside)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - (2.2 - 2.6)) < 0.3
     assert wrong(alone, truth) >= 2
-    told = detect_segment(seg, VEHICLE, m, DetectParams(register_prior_xy=(1.9, 0.1)))
+    ends = detect_segment(seg, VEHICLE, m, DetectParams())
+    assert abs(ends.diagnostics["registration"]["shift_along_m"] - 2.2) < 0.3
+    assert wrong(ends, truth) == 0
+    told = detect_segment(
+        seg, VEHICLE, m, dataclasses.replace(inside, register_prior_xy=(1.9, 0.1))
+    )
     reg = told.diagnostics["registration"]
     assert abs(reg["shift_along_m"] - 2.2) < 0.3
     assert abs(reg["bias_xy_m"][0] - 2.2) < 0.3  # for the next segment's prior
@@ -153,13 +162,15 @@ def test_the_stalls_seen_before_pin_the_pitch_alias():
     """Cars do not move between two passes minutes apart: the pattern of full and empty
     stalls seen before is a fingerprint that does not repeat with the pitch. Given as the
     registration's occupancy prior, it finds a bias of 2.2 m where the points and the bias
-    prior alone pick 2.2 - 2.6 m."""
+    prior alone pick 2.2 - 2.6 m (the row's ends left out: the stretch compared stops
+    inside the row)."""
     seg, m, truth = _alias_case(2.2)
-    alone = detect_segment(seg, VEHICLE, m, DetectParams())
+    inside = DetectParams(register_row_end_m=-2.0)
+    alone = detect_segment(seg, VEHICLE, m, inside)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - (2.2 - 2.6)) < 0.3
     assert wrong(alone, truth) >= 3
     seen = tuple((sid, 0.9 if occ else 0.1) for sid, occ in truth.items())
-    told = detect_segment(seg, VEHICLE, m, DetectParams(register_stall_prior=seen))
+    told = detect_segment(seg, VEHICLE, m, dataclasses.replace(inside, register_stall_prior=seen))
     reg = told.diagnostics["registration"]
     assert abs(reg["shift_along_m"] - 2.2) < 0.3
     assert reg["confidence"] > 0.95 and reg["aliases"][0][0] == 0.0
@@ -171,7 +182,8 @@ def test_an_unsure_alias_makes_an_unsure_judgement():
     judged under both, weighted: inside a run of equal stalls the aliases agree and the
     judgement stays sure; where a free stall meets an occupied one it falls towards 0.5."""
     seg, m, truth = _alias_case(1.3)
-    res = detect_segment(seg, VEHICLE, m, DetectParams())
+    # the row's ends left out (they would tell the aliases apart)
+    res = detect_segment(seg, VEHICLE, m, DetectParams(register_row_end_m=-2.0))
     reg = res.diagnostics["registration"]
     w = sorted((a[1] for a in reg["aliases"]), reverse=True)
     assert abs(sum(w) - 1.0) < 0.01 and w[0] < 0.8 and w[1] > 0.2

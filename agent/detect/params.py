@@ -177,8 +177,13 @@ class DetectParams:
     # of them are told from a car's face (see register_max_depth_m). It is what lets a
     # row's ends - where the tiling of equal stalls stops - tell the pitch aliases apart:
     # under the wrong one the row's end car stands a pitch past the row, and an empty
-    # stall at the other end holds nothing.
-    register_p_row_end: float = 0.3
+    # stall at the other end holds nothing. With the island's deep returns left out, what
+    # is left there face-deep is seldom anything but a car a pitch off: at 0.3 the ends
+    # weighed log(0.6 / 0.3) against the bias prior and lost where the bias passed half
+    # a pitch (13 of 136 lots and pilots had a segment a stall off; at 0.15, 9; at 0.1,
+    # 8, but a fleet simulation's pass then went wrong with a confidence its fusion
+    # believed).
+    register_p_row_end: float = 0.15
     # How far past the row's first and last stalls (in the points' own s) the stretch of
     # points compared with the stalls reaches (negative: it stops inside the row), where
     # the sensors swept: far enough to hold the end car of a row displaced by a GPS bias
