@@ -126,3 +126,11 @@ def test_group_percentiles_are_numpys():
             continue
         want = np.percentile(values[m], qs)
         assert np.array_equal(row, want), (m.size, row - want)
+
+
+def test_run_positions_lays_runs_end_to_end():
+    run, j = grouped.run_positions(np.array([2, 0, 3, 1]))
+    assert run.tolist() == [0, 0, 2, 2, 2, 3]
+    assert j.tolist() == [0, 1, 0, 1, 2, 0]
+    empty_run, empty_j = grouped.run_positions(np.zeros(3, int))
+    assert empty_run.size == empty_j.size == 0

@@ -21,6 +21,14 @@ def groups(labels: np.ndarray, n: int) -> list[np.ndarray]:
     return [order[starts[k] : starts[k + 1]] for k in range(n)]
 
 
+def run_positions(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Runs of ``counts[i]`` items laid end to end: for every item its run ``i`` and its
+    place ``j`` in that run (0 .. counts[i] - 1), without a loop over the runs."""
+    counts = np.asarray(counts, np.int64)
+    run = np.repeat(np.arange(counts.size), counts)
+    return run, np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
 def percentile_sorted(v: np.ndarray, q: float) -> float:
     """``float(np.percentile(v, q))`` for ``v`` sorted ascending: numpy's default method -
     virtual index (n - 1) q / 100, and its _lerp, which interpolates from the upper

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
+from agent.detect.grouped import run_positions
 from agent.detect.observed import hidden_behind, stall_fronts
 from agent.detect.params import DetectParams
 from agent.detect.pathframe import PathFrame
@@ -699,9 +700,8 @@ def coarse_lateral_profile(
     cnt = np.maximum(b - a, 0)
     if cnt.sum() == 0:
         return np.array([0.0]), np.array([0.0])
-    k = np.repeat(np.arange(geo.side.size), cnt)
-    start = np.repeat(a, cnt)
-    idx = start + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    k, j = run_positions(cnt)  # every (stall, point in its extent) pair
+    idx = a[k] + j
     nbin = int(round(2 * max_shift_m / step_m)) + 1
     s_min = float(ss[0])
     nw = max(1, int(np.ceil((float(ss[-1]) - s_min) / window_m)))

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.detect.params import DetectParams, RegistrationHypothesis
+from agent.geo.track_smoothing import cumulative_integral
 from agent.points import Poses, Segment
 
 
@@ -67,11 +68,8 @@ def bias_change(
     inside = (t >= t_a - avg_s) & (t <= t_b + avg_s)
     if np.any(np.diff(t[inside]) > max_gap_s):
         return None  # not tracked all the way (an outage): the path between is unknown
-    vx = poses.speed_mps * np.cos(poses.heading_rad)
-    vy = poses.speed_mps * np.sin(poses.heading_rad)
-    dt = np.diff(t)
-    rx = np.concatenate([[0.0], np.cumsum(0.5 * (vx[1:] + vx[:-1]) * dt)])
-    ry = np.concatenate([[0.0], np.cumsum(0.5 * (vy[1:] + vy[:-1]) * dt)])
+    rx = cumulative_integral(t, poses.speed_mps * np.cos(poses.heading_rad))
+    ry = cumulative_integral(t, poses.speed_mps * np.sin(poses.heading_rad))
     ex, ey = poses.x_m - rx, poses.y_m - ry  # the bias, plus a constant
 
     def around(tc: float, lo: float, hi: float) -> np.ndarray | None:

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from agent.detect import kernels
+from agent.detect.grouped import run_positions
 from agent.detect.pathframe import PathFrame
 from agent.io.stallmap import StallMapUtm
 from agent.points import Poses
@@ -38,10 +39,8 @@ def dense_poses(poses: Poses, step_m: float = _POSE_STEP_M) -> Poses:
     # i + j / k[i] for j < k[i], for every interval i, then the last pose: built in one go
     # (a long pass has thousands of intervals); the same divisions and sums as a per-interval
     # np.arange(k[i]) / k[i] + i, so the same floats.
-    start = np.repeat(np.cumsum(k) - k, k)
-    i = np.repeat(np.arange(len(k)), k)
-    kk = np.repeat(k, k)
-    frac = np.concatenate([(np.arange(int(k.sum())) - start) / kk + i, [len(d)]])
+    i, j = run_positions(k)
+    frac = np.concatenate([j / k[i] + i, [len(d)]])
     idx = np.arange(len(poses))
     return Poses(
         t=np.interp(frac, idx, poses.t),

@@ -106,8 +106,7 @@ def _side_kinds(near_map: StallMapUtm | None, geo, params: DetectParams) -> dict
 def _shift_stalls(stalls: StallMapUtm, frame: PathFrame, ks, kv) -> StallMapUtm:
     """The stalls moved across the path by the lateral shift at their place along it."""
     s_c, _ = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
-    t = frame.tangent_at(s_c)
-    move = np.interp(s_c, ks, kv)[:, None] * np.column_stack([-t[:, 1], t[:, 0]])
+    move = _shift_xy(frame, s_c, 0.0, np.interp(s_c, ks, kv))
     return StallMapUtm(
         list(stalls.ids),
         list(stalls.kinds),

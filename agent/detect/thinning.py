@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.geo.track_smoothing import cumulative_integral
 from agent.points import Poses
 
 
@@ -36,7 +37,7 @@ def keep_by_travel(
         return np.ones(n, dtype=bool)
     v = np.nan_to_num(np.asarray(poses.speed_mps, float), nan=0.0)
     pt = np.asarray(poses.t, float)
-    travel_p = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(pt))])
+    travel_p = cumulative_integral(pt, v)
     # floor of the travel in units of min_travel_m: the stretch each cycle was reported in
     stretch = np.floor(np.interp(t, pt, travel_p) / min_travel_m).astype(np.int64)
     order = np.lexsort((t, stretch, sensor))

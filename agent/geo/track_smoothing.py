@@ -31,6 +31,12 @@ import numpy as np
 from agent.points import Poses
 
 
+def cumulative_integral(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The integral of ``y`` over ``t`` from ``t[0]`` to every ``t`` (trapezoids): the
+    distance driven from a speed, the displacement from a velocity."""
+    return np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t))])
+
+
 def _centred_mean(v: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Mean of v[i - half[i] : i + half[i] + 1] for every i (prefix sums)."""
     c = np.concatenate([[0.0], np.cumsum(v)])
@@ -48,11 +54,10 @@ def smoothed_positions(poses: Poses, window_s: float) -> tuple[np.ndarray, np.nd
     t = np.asarray(poses.t, float)
     v = np.nan_to_num(np.asarray(poses.speed_mps, float), nan=0.0)
     h = np.asarray(poses.heading_rad, float)
-    vx, vy = v * np.cos(h), v * np.sin(h)
-    dt = np.diff(t)
-    dx = np.concatenate([[0.0], np.cumsum(0.5 * (vx[1:] + vx[:-1]) * dt)])
-    dy = np.concatenate([[0.0], np.cumsum(0.5 * (vy[1:] + vy[:-1]) * dt)])
+    dx = cumulative_integral(t, v * np.cos(h))
+    dy = cumulative_integral(t, v * np.sin(h))
     # the window in fixes (the fixes come at a steady rate within a segment)
+    dt = np.diff(t)
     step = float(np.median(dt)) if dt.size else 0.1
     half_w = max(int(round(0.5 * window_s / max(step, 1e-3))), 0)
     i = np.arange(n)
