@@ -209,12 +209,9 @@ def window_weights(
         if m.misaligned <= 0.0:
             weights.append([1.0] * len(m.stalls))
             continue
-        other = labels.copy()
-        other[k] = not labels[k]
+        _, flipped = flip_gain(k)  # the chains with this message's label the other way
         sign = 1.0 if labels[k] else -1.0  # ll holds the chains under the labels as they are
-        delta = {
-            sid: sign * (ll[sid] - chain_loglik(chains[sid], other, msgs)) for sid in stalls_of[k]
-        }
+        delta = {sid: sign * (ll[sid] - flipped[sid]) for sid in stalls_of[k]}
         x_all = math.log((1.0 - m.misaligned) / m.misaligned) + math.fsum(delta.values())
         out = []
         for sid in m.stalls:
