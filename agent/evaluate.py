@@ -138,6 +138,11 @@ def evaluate_messages(
     )
 
 
+def pct(x: float | None) -> str:
+    """A rate as a fixed-width percentage for the tables (``    -`` where there is none)."""
+    return "    -" if x is None else f"{100 * x:5.1f}%"
+
+
 def _rate(x: float | None) -> str:
     return "   -  " if x is None else f"{100 * x:5.1f}%"
 

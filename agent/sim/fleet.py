@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.evaluate import Counts
+from agent.evaluate import Counts, pct
 
 # Places: scene name, the stalls option (lot: per row; street: total), the kind.
 PLACES = {
@@ -364,10 +364,6 @@ def calibrate(opt: FleetOptions, pool, work: Path):
 # ------------------------------------------------------------------------ scoring
 
 
-def _pct(x: float | None) -> str:
-    return "    -" if x is None else f"{100 * x:5.1f}%"
-
-
 @dataclass
 class FleetReport:
     after_pass: dict  # n -> (Counts fused, Counts single-pass)
@@ -628,9 +624,9 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
         m = cal.model_for_kind(kind)
         kc = cal.kinds[kind]
         L.append(
-            f"  {kind:<14} measured Type I {_pct(kc.type1)} of {kc.occupied_observed}, Type II "
-            f"{_pct(kc.type2)} of {kc.free_observed}; model {_pct(m.measurement.type1)}, "
-            f"{_pct(m.measurement.type2)}; prior {m.markov.prior:.2f}, turnover "
+            f"  {kind:<14} measured Type I {pct(kc.type1)} of {kc.occupied_observed}, Type II "
+            f"{pct(kc.type2)} of {kc.free_observed}; model {pct(m.measurement.type1)}, "
+            f"{pct(m.measurement.type2)}; prior {m.markov.prior:.2f}, turnover "
             f"{m.markov.turnover_per_h:g}/h"
         )
         if kc.fit is not None:
@@ -650,7 +646,7 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
                 )
             L.append(
                 f"  {'':<14} misregistered segments {kc.fit.misaligned_segments:.1f} of "
-                f"{kc.fit.segments}: share {_pct(ms.misaligned)}{conf}"
+                f"{kc.fit.segments}: share {pct(ms.misaligned)}{conf}"
             )
     L.append("accuracy of the fused map right after a stall's n-th pass (p >= 0.5 is occupied),")
     L.append("against the truth when the probe passed the stall; of the single pass's own")
@@ -666,11 +662,11 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
         a, b = fused.type1, fused.type2
         c, d = single.type1, single.type2
         e, f = (same.type1, same.type2) if same is not None else (None, None)
-        tail = f"   {_pct(e):>12} {_pct(f):>7}" if same is not None else ""
+        tail = f"   {pct(e):>12} {pct(f):>7}" if same is not None else ""
         return (
-            f"  {label:<7} {fused.occupied_observed:>5} {_pct(a):>7} "
-            f"{fused.free_observed:>5} {_pct(b):>7}   "
-            f"{_pct(c):>12} {_pct(d):>7}" + tail
+            f"  {label:<7} {fused.occupied_observed:>5} {pct(a):>7} "
+            f"{fused.free_observed:>5} {pct(b):>7}   "
+            f"{pct(c):>12} {pct(d):>7}" + tail
         )
 
     for n in PASS_BUCKETS:
@@ -695,11 +691,11 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
         L.append("accuracy of the map at any moment, by that age (the belief decays to the prior):")
         L.append(f"  {'age':<10} {'occ':>6} {'TypeI':>7} {'free':>6} {'TypeII':>7}")
         for label, c in rep.by_age.items():
-            if c.occupied_observed + c.free_observed == 0:
+            if c.observed == 0:
                 continue
             L.append(
-                f"  {label:<10} {c.occupied_observed:>6} {_pct(c.type1):>7} "
-                f"{c.free_observed:>6} {_pct(c.type2):>7}"
+                f"  {label:<10} {c.occupied_observed:>6} {pct(c.type1):>7} "
+                f"{c.free_observed:>6} {pct(c.type2):>7}"
             )
     L.append(
         f"order independence: the same observations fused in a random order differ by at "

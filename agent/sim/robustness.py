@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.evaluate import Counts
+from agent.evaluate import Counts, pct
 from agent.vehicle import SensorMount
 
 
@@ -153,16 +153,12 @@ def run(
     return out
 
 
-def _pct(x: float | None) -> str:
-    return "    -" if x is None else f"{100 * x:5.1f}%"
-
-
 def format_table(res: dict[tuple[str, str], Counts]) -> list[str]:
     lines = [f"  {'variant':<10} {'scene':<7} {'occ':>5} {'Type I':>7} {'free':>5} {'Type II':>7}"]
     for (v, sc), c in res.items():
         lines.append(
-            f"  {v:<10} {sc:<7} {c.occupied_observed:>5} {_pct(c.type1):>7} "
-            f"{c.free_observed:>5} {_pct(c.type2):>7}"
+            f"  {v:<10} {sc:<7} {c.occupied_observed:>5} {pct(c.type1):>7} "
+            f"{c.free_observed:>5} {pct(c.type2):>7}"
         )
     return lines
 
