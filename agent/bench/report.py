@@ -337,6 +337,7 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         "SegmentProcessor.process + msgpack sink; a FrontEnd fed a trip at live pace meanwhile)"
     )
     shipped = shipped_trips()
+    labels: dict[str, str] = {}  # trip directory name -> its resampled segment's row
     if cfg.quick:
         pilot = [t for t in shipped if t.name == "pilot"] or shipped[:1]
         trips = pilot
@@ -349,6 +350,7 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
             SimSpec("lot", seed=1, speed_mph=1.0, back_rows=True, label="1mph"), cfg.work_dir
         )
         trips, live, n_max, repeats = [t10, slow], (shipped[0] if shipped else t10), 50_000, 2
+        labels = {t10.name: "at speed", slow.name: "1 mph"}
         rep.line(
             "    segments: the long loop's first 10 minutes, a lot pass with back rows at 1 mph, "
             "and each one's largest segment resampled to 50,000 points; each twice"
@@ -383,7 +385,7 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
             row(f"{lo:,}-{hi:,}", sel)
     for trip in sorted({x.get("trip", "") for x in samples if x["reason"] == "densified"}):
         # the resampled segments one by one: a slow pass's (thinned) and one at speed
-        label = "1 mph" if "1mph" in trip else ("at speed" if "min" in trip else trip)
+        label = labels.get(trip, trip)
         sel = [x for x in samples if x["reason"] == "densified" and x.get("trip") == trip]
         row(f"50k, {label}"[:16], sel)
     w = latency.summarize(samples)
