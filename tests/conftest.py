@@ -7,12 +7,13 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# CI clones the repo elsewhere with shared/ beside the clone; here it is /work/shared.
-SHARED = REPO.parent / "shared"
+# Real data no one on the team wrote, copied into the repository with its licences
+# (tests/data/README.md): a clone needs nothing beside it.
+DATA = REPO / "tests" / "data"
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    if not SHARED.is_dir():
-        pytest.fail(f"the shared corpus is missing: expected it at {SHARED}")
-    return SHARED
+def data_dir() -> Path:
+    if not DATA.is_dir():
+        pytest.fail(f"the test data are missing: expected them at {DATA}")
+    return DATA

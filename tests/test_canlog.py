@@ -15,8 +15,8 @@ from agent.io import canlog
 from agent.io.candump import format_candump, write_candump
 from agent.io.canlog import read_can_log
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-CORPUS_LOG = SHARED / "corpus" / "ars408" / "candump.log"
+DATA = Path(__file__).resolve().parent / "data"
+CORPUS_LOG = DATA / "ars408" / "candump.log"
 N_CORPUS = 24878
 
 

@@ -10,8 +10,8 @@ import cantools
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-CORPUS_LOG = SHARED / "corpus" / "ars408" / "candump.log"
+DATA = REPO / "tests" / "data"
+CORPUS_LOG = DATA / "ars408" / "candump.log"
 DBC = REPO / "dbc" / "conti_ars_srr.dbc"
 
 # interfaces.md section 1, copied by hand: name -> (start, length, scale, offset, min, max, unit)

@@ -30,8 +30,8 @@ from agent.radar.detections import Detections
 from agent.radar.profile import load_profile
 from agent.vehicle import RadarProfileConfig
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-CORPUS_LOG = SHARED / "corpus" / "ars408" / "candump.log"
+DATA = Path(__file__).resolve().parent / "data"
+CORPUS_LOG = DATA / "ars408" / "candump.log"
 N_CORPUS = 24878
 J1939 = "18FEF100#FFFFFFFF0000FFFF"  # a J1939 CCVS-style frame from another ECU
 EXT = 0x80000000

@@ -36,8 +36,8 @@ def test_tpv_rows():
     assert f.course_deg[0] == 91.0 and f.t_host[0] == 1.0
 
 
-def test_corpus_tpv_reports_decode(shared_dir):
-    chk = shared_dir / "corpus" / "gpsd-nmea" / "bu353s4.log.chk"
+def test_corpus_tpv_reports_decode(data_dir):
+    chk = data_dir / "gpsd-nmea" / "bu353s4.log.chk"
     reports = [json.loads(x) for x in chk.read_text().splitlines() if x.startswith("{")]
     tpv = [r for r in reports if r.get("class") == "TPV" and r.get("mode", 0) >= 2 and "time" in r]
     f = tpv_to_fixes(reports, [0.0] * len(reports))

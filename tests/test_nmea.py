@@ -17,8 +17,8 @@ from agent.gps.fixes import Fixes
 from agent.gps.nmea import NmeaParser, host_time
 from agent.io.nmealog import iter_nmea_lines, read_nmea_log
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-CORPUS = SHARED / "corpus" / "gpsd-nmea"
+DATA = Path(__file__).resolve().parent / "data"
+CORPUS = DATA / "gpsd-nmea"
 
 
 def nmea(body: str) -> str:

@@ -1,4 +1,4 @@
-"""The NMEA parser against gpsd's own regression expectations (shared/corpus/gpsd-nmea/).
+"""The NMEA parser against gpsd's own regression expectations (tests/data/gpsd-nmea/).
 
 In a ``.chk`` file the lines that are not JSON are the sentences gpsd accepted, in order,
 and each JSON line is a report gpsd made after the sentence before it. gpsd reports a TPV
@@ -35,8 +35,8 @@ from agent.gps.fixes import Fixes
 from agent.gps.nmea import NmeaParser
 from agent.io.nmealog import iter_nmea_lines, read_nmea_log
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-CORPUS = SHARED / "corpus" / "gpsd-nmea"
+DATA = Path(__file__).resolve().parent / "data"
+CORPUS = DATA / "gpsd-nmea"
 LOGS = sorted(CORPUS.glob("*.log"))
 ROLLOVER_S = 1024 * 7 * 86400.0
 
@@ -115,7 +115,7 @@ def _iso(t: str) -> float:
 
 
 def test_corpus_is_complete():
-    assert CORPUS.is_dir(), f"the shared corpus is missing: expected it at {CORPUS}"
+    assert CORPUS.is_dir(), f"the test data are missing: expected it at {CORPUS}"
     assert len(LOGS) == 114
     assert all(p.with_name(p.name + ".chk").is_file() for p in LOGS)
 

@@ -412,7 +412,7 @@ def test_every_corpus_log_gives_a_sane_track():
     from agent.errors import SkipCounter
     from agent.io.nmealog import read_nmea_log
 
-    corpus = Path(__file__).resolve().parents[1].parent / "shared" / "corpus" / "gpsd-nmea"
+    corpus = Path(__file__).resolve().parent / "data" / "gpsd-nmea"
     logs = sorted(corpus.glob("*.log"))
     assert len(logs) == 114
     with_poses = 0

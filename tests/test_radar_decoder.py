@@ -25,8 +25,8 @@ from agent.radar.profile import (
 )
 from agent.vehicle import RadarProfileConfig
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-CORPUS_LOG = SHARED / "corpus" / "ars408" / "candump.log"
+DATA = Path(__file__).resolve().parent / "data"
+CORPUS_LOG = DATA / "ars408" / "candump.log"
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ VCAN_IFACE = os.environ.get("PARKAGENT_VCAN", "vcan0")
 ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface (linux/if_arp.h)
 IFF_UP = 0x1
 HERE = Path(__file__).resolve().parent
-SHARED_DIR = HERE.parents[1].parent / "shared"
+DATA_DIR = HERE.parent / "data"
 VM_HINT = "on a kernel without CAN run: tests/vcan/run_vm_tests.sh"
 
 
@@ -185,9 +185,9 @@ def can_utils() -> dict[str, str]:
 
 @pytest.fixture(scope="session")
 def ars408_candump() -> Path:
-    path = SHARED_DIR / "corpus" / "ars408" / "candump.log"
+    path = DATA_DIR / "ars408" / "candump.log"
     if not path.is_file():
-        # Real data is part of the checkout's surroundings (../shared); missing is an error.
+        # Real data is part of the checkout (tests/data); missing is an error.
         pytest.fail(f"missing corpus file {path}", pytrace=False)
     return path
 

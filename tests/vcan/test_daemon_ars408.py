@@ -1,4 +1,4 @@
-"""The real ARS408 recording (../shared/corpus/ars408/candump.log) played onto vcan0 with
+"""The real ARS408 recording (tests/data/ars408/candump.log) played onto vcan0 with
 canplayer and read through the live path (CanReader: kernel filters, the raw recvmsg loop,
 FrameBatch hand-over) into the radar decoder gives the same objects as decoding the file:
 every cycle, every value. The file is played 8x faster than recorded (144 s -> 18 s, about
