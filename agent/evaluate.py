@@ -221,3 +221,127 @@ def passed_stalls(poses, vehicle, stall_map_utm) -> frozenset[str]:
         if seen_mask(pts, dense, vehicle).any():
             ids.append(sid)
     return frozenset(ids)
+
+
+# -- pooled over trips, the last report of each stall ------------------------------------
+
+# The kinds of a pool: off-street lots (perpendicular and angled stalls) and on-street
+# (parallel), as the seed paper's Table I groups them.
+POOL_OF_KIND = {"perpendicular": "off-street", "angled": "off-street", "parallel": "on-street"}
+
+# The reliability table's bins of p_occupied.
+RELIABILITY_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0000001)
+
+
+@dataclass
+class TripReports:
+    """What one trip contributes to a pool: each stall's last report (message order) as
+    (occupied, p_occupied, the time the probe passed it), its kind, its truth, and the
+    stalls that should have been reported (observable)."""
+
+    last: dict[str, tuple[bool, float, float]]
+    kinds: dict[str, str]
+    truth: Truth
+    observable: frozenset[str] | None
+
+
+@dataclass
+class PoolEval:
+    counts: dict[str, Counts]  # by pool
+    observable: dict[str, int]
+    reported: dict[str, int]  # observable stalls reported
+    # (pool, p_occupied, truly occupied) of every scored stall: the reliability table's rows
+    judged: list[tuple[str, float, bool]] = field(default_factory=list)
+
+    def coverage(self, pool: str) -> float | None:
+        n = self.observable.get(pool, 0)
+        return self.reported.get(pool, 0) / n if n else None
+
+
+def last_reports(messages: list[dict], pass_time) -> dict[str, tuple[bool, float, float]]:
+    """Each stall's last report over ``messages`` (in order), with the time the probe
+    passed it: ``pass_time(stall_id, t_start, t_end)`` (the closest approach within the
+    reporting segment's span)."""
+    out: dict[str, tuple[bool, float, float]] = {}
+    for msg in messages:
+        seg = msg.get("segment", {})
+        t0, t1 = float(seg.get("t_start", 0.0)), float(seg.get("t_end", 0.0))
+        for s in msg.get("stalls", []):
+            sid = str(s["id"])
+            p = float(s.get("p_occupied", 1.0 if s["occupied"] else 0.0))
+            out[sid] = (bool(s["occupied"]), p, pass_time(sid, t0, t1))
+    return out
+
+
+def pool_evaluate(trips: list[TripReports]) -> PoolEval:
+    """Type I / II over each pool's last reports, the truth taken when the probe passed
+    each stall; coverage against the observable stalls."""
+    ev = PoolEval({}, {}, {})
+    for tr in trips:
+        for sid, (occupied, p, t_pass) in tr.last.items():
+            pool = POOL_OF_KIND.get(tr.kinds.get(sid, ""), "unknown")
+            truth = tr.truth.occupied_at(sid, t_pass, t_pass)
+            if truth is None:
+                continue
+            ev.counts.setdefault(pool, Counts()).count(truth, occupied)
+            ev.judged.append((pool, p, truth))
+        if tr.observable is not None:
+            for sid in tr.observable:
+                pool = POOL_OF_KIND.get(tr.kinds.get(sid, ""), "unknown")
+                ev.observable[pool] = ev.observable.get(pool, 0) + 1
+                ev.reported[pool] = ev.reported.get(pool, 0) + (sid in tr.last)
+    return ev
+
+
+def reliability(judged: list[tuple[str, float, bool]], bins=RELIABILITY_BINS) -> list[tuple]:
+    """Rows (lo, hi, stalls, share truly occupied, share right) of p_occupied bins: where
+    p means what it says, the share occupied lies inside its bin."""
+    rows = []
+    p = np.array([j[1] for j in judged], float)
+    occ = np.array([j[2] for j in judged], bool)
+    for lo, hi in zip(bins[:-1], bins[1:], strict=True):
+        m = (p >= lo) & (p < hi)
+        n = int(m.sum())
+        right = (p[m] >= 0.5) == occ[m]
+        rows.append(
+            (
+                lo,
+                min(hi, 1.0),
+                n,
+                float(occ[m].mean()) if n else None,
+                float(right.mean()) if n else None,
+            )
+        )
+    return rows
+
+
+def format_pool(ev: PoolEval) -> str:
+    lines = [f"  {'pool':<11} {'occ':>4} {'TypeI':>7} {'free':>5} {'TypeII':>7} {'coverage':>9}"]
+    for pool in sorted(ev.counts):
+        c = ev.counts[pool]
+        cov = ev.coverage(pool)
+        lines.append(
+            f"  {pool:<11} {c.occupied_observed:>4} {_rate(c.type1):>7} {c.free_observed:>5} "
+            f"{_rate(c.type2):>7} {_rate(cov):>9}"
+        )
+    lines.append("  reliability of p_occupied (all pools):")
+    lines.append(f"    {'p':<11} {'stalls':>6} {'occupied':>9} {'right':>7}")
+    for lo, hi, n, share, right in reliability(ev.judged):
+        lines.append(f"    {f'{lo:.1f}-{hi:.1f}':<11} {n:>6} {_rate(share):>9} {_rate(right):>7}")
+    return "\n".join(lines)
+
+
+def pass_time_from_track(t: np.ndarray, xy: np.ndarray, centres: dict[str, np.ndarray]):
+    """``pass_time`` for last_reports: when the probe (its track ``t``, ``xy``) came
+    closest to a stall's centre within a segment's span (the span's middle where the
+    stall or the track there is unknown)."""
+
+    def at(sid: str, t0: float, t1: float) -> float:
+        c = centres.get(sid)
+        m = (t >= t0) & (t <= t1)
+        if c is None or not m.any():
+            return 0.5 * (t0 + t1)
+        d = np.hypot(xy[m, 0] - c[0], xy[m, 1] - c[1])
+        return float(t[m][int(np.argmin(d))])
+
+    return at

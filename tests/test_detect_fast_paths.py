@@ -13,6 +13,7 @@ from scipy.special import logsumexp
 
 from agent.detect import filters, grouped, matching
 from agent.detect.pathframe import PathFrame
+from agent.detect.stallframe import stall_frames
 from agent.io.stallmap import StallMapUtm
 from agent.points import Poses
 
@@ -91,8 +92,11 @@ def test_stall_geometry_is_per_polygon_projection():
     )
     frame = PathFrame.from_poses(poses)
     geo = matching.stall_geometry(stalls, frame)
-    for i, p in enumerate(stalls.polygons_m):
-        s, _ = frame.project(p[:, 0], p[:, 1])
+    sf = stall_frames(stalls, frame.project)
+    for i in range(len(stalls)):
+        # a stall's extent along the path is its front's: the side that faces the path
+        ends = np.array([sf.front_a[i], sf.front_b[i]])
+        s, _ = frame.project(ends[:, 0], ends[:, 1])
         assert geo.s0[i] == s.min() and geo.s1[i] == s.max()
 
 

@@ -48,7 +48,11 @@ def test_a_biased_gps_is_registered_to_the_map(kind, bias, tol):
     reg = res.diagnostics["registration"]
     assert abs(reg["shift_along_m"] - bias[0]) < tol
     assert abs(reg["shift_left_m"] - bias[1]) < 0.5
-    assert wrong(res, truth) == 0
+    # no stall judged wrong with any confidence; at most one left in doubt (a parallel
+    # stall beside a car, seen for few cycles through the gaps between the wedges)
+    doubt = [s for s in res.stalls if s.occupied != truth[s.id]]
+    assert len(doubt) <= (1 if kind == "parallel" else 0)
+    assert all(0.3 < s.p_occupied < 0.7 for s in doubt)
     # reported positions are corrected into the map's frame: a cluster sits over a car
     car_x = [10.0 + (i + 0.5) * rows[0].pitch_m for i, o in enumerate(occ) if o]
     for c in res.clusters:
@@ -227,7 +231,9 @@ def test_a_standing_probe_does_not_outweigh_the_row():
     s_path = np.linspace(0, 50, 50)
     # the weighting under test, with the prior held at 1 m (a wider one lets each window
     # follow its own points more, the pole's included)
-    p = DetectParams(register_prior_sigma_m=1.0)
+    # and each window's shift as free to wander as a raw GPS track's bias (a rigid track's
+    # chain holds the windows together, which hides the pole's tug)
+    p = DetectParams(register_prior_sigma_m=1.0, track_window_s=0.0)
     _, kv, _ = matching.register_along_path(pts, side, geo, use, s_path, t, p, pt_w=w)
     # still worth 30 points at a stall's edge: it tugs its window a little
     assert np.all(np.abs(kv - bias) < 0.5)

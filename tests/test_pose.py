@@ -227,14 +227,36 @@ def test_creeping_from_the_start_gets_a_first_heading_from_the_fixes():
     p = track.extend(crawl)
     assert 0 < len(p) < n and track.skips.counts[R_NO_HEADING] == n - len(p)
     assert p.t[0] - T0 == pytest.approx(5.0 / 0.45, abs=3.0)
-    assert np.allclose(p.heading_rad, p.heading_rad[0])  # then held
-    assert abs(p.heading_rad[0] - math.pi / 2) < math.radians(6)
+    # the course never agrees with itself: each further 5 m chord sets it, or it is held
+    assert np.unique(p.heading_rad).size <= 3
+    assert np.all(np.abs(p.heading_rad - math.pi / 2) < math.radians(8))
     # standing with the same jitter for a minute: no chord of 5 m, no heading
     still = fixes_from_grid(
         T0 + np.arange(600) / 10.0, X0 + rng.normal(0, 0.2, 600), Y0 + rng.normal(0, 0.2, 600),
         0.05, heading_rad=rng.uniform(-math.pi, math.pi, 600),
     )  # fmt: skip
     assert len(PoseTrack(PROJ).extend(still)) == 0
+
+
+def test_a_creeping_probe_follows_its_course_through_a_u_turn():
+    # 0.6 m/s all the way, a 6 m radius U-turn in the middle, the Doppler course a few
+    # degrees off per fix: the heading turns with it (a held heading would keep the first
+    # direction and place every detection after the turn mirrored across the path)
+    rng = np.random.default_rng(5)
+    v, r = 0.6, 6.0
+    t = T0 + np.arange(0, 900) / 10.0
+    s = v * (t - T0)
+    straight = 15.0
+    turn_len = math.pi * r
+    h = np.where(s < straight, math.pi / 2, math.pi / 2 + np.clip((s - straight) / r, 0.0, math.pi))
+    x = X0 + np.concatenate([[0.0], np.cumsum(v * np.cos(h[1:]) * 0.1)])
+    y = Y0 + np.concatenate([[0.0], np.cumsum(v * np.sin(h[1:]) * 0.1)])
+    course = h + rng.normal(0, math.radians(5.0), h.size)
+    p = PoseTrack(PROJ).extend(fixes_from_grid(t, x, y, v, heading_rad=course))
+    after = (p.t - T0) * v > straight + turn_len + 1.0
+    assert after.sum() > 50
+    back = np.degrees(p.heading_rad[after] - 3 * math.pi / 2)
+    assert np.all(np.abs((back + 180) % 360 - 180) < 20)
 
 
 def test_gga_only_heading_and_speed_from_displacement():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.geo.track_smoothing import smoothed_positions
+from agent.geo.track_smoothing import smoothed_headings, smoothed_positions
 from agent.points import Poses
 
 
@@ -56,3 +56,38 @@ def test_no_window_is_the_raw_fixes():
     poses, _, _ = _drive()
     sx, sy = smoothed_positions(poses, 0.0)
     assert np.array_equal(sx, poses.x_m) and np.array_equal(sy, poses.y_m)
+
+
+def test_a_pass_shorter_than_the_window_is_one_offset_from_the_fixes_to_its_ends():
+    # a receiver whose bias wanders by 2 m within seconds (multipath in a lot): the Doppler
+    # track is rigid, so the whole pass is placed by one offset, ends included
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 40.0, 0.1)
+    x, y = 3.5 * t, np.zeros(t.size)
+    bias = np.zeros((2, t.size))
+    for i in range(1, t.size):  # Gauss-Markov, tau 5 s, 2 m rms per axis
+        bias[:, i] = 0.98 * bias[:, i - 1] + rng.normal(0, 2.0 * np.sqrt(1 - 0.98**2), 2)
+    poses = Poses(t, x + bias[0], y + bias[1], np.zeros(t.size), np.full(t.size, 3.5))
+    sx, sy = smoothed_positions(poses, 120.0)
+    ex, ey = sx - x, sy - y
+    assert np.ptp(ex) < 1e-9 and np.ptp(ey) < 1e-9  # one offset: the fixes' mean bias
+    assert abs(ex[0] - bias[0].mean()) < 1e-6
+    assert np.ptp(poses.x_m - x) > 3.0  # what the raw fixes did over the pass
+
+
+def test_headings_of_a_creeping_probe_are_its_direction_over_metres_of_travel():
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 60.0, 0.1)
+    v = np.where(t < 20.0, 0.5, np.where(t < 30.0, 0.0, 0.5))  # creeping, a stop, creeping
+    true_h = np.where(t < 30.0, 0.3, 0.3 + 0.02 * (t - 30.0))  # then a slow turn
+    noisy = true_h + rng.normal(0, np.radians(6.0), t.size)  # the course at 0.5 m/s
+    x = np.concatenate([[0.0], np.cumsum(v[1:] * np.cos(true_h[1:]) * 0.1)])
+    y = np.concatenate([[0.0], np.cumsum(v[1:] * np.sin(true_h[1:]) * 0.1)])
+    poses = Poses(t, x, y, noisy, v)
+    sh = smoothed_headings(poses, 3.0, 5.0)
+    moving = (v > 0) & (t > 6.0) & (t < 54.0)
+    assert np.degrees(np.std(sh[moving] - true_h[moving])) < 2.0
+    assert np.degrees(np.std(noisy[moving] - true_h[moving])) > 5.0
+    # standing: less than half the travel in the window, the pose's own heading stays
+    still = (t > 24.0) & (t < 26.0)
+    assert np.array_equal(sh[still], noisy[still])

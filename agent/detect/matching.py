@@ -56,6 +56,7 @@ from agent.detect.grouped import run_positions
 from agent.detect.observed import hidden_behind, stall_fronts
 from agent.detect.params import DetectParams
 from agent.detect.pathframe import PathFrame
+from agent.detect.stallframe import stall_frames
 from agent.io.stallmap import StallMapUtm
 
 _BIN_M = 0.05
@@ -101,14 +102,12 @@ def stall_geometry(stalls: StallMapUtm, frame: PathFrame) -> StallGeometry:
     s0 = np.zeros(n)
     s1 = np.zeros(n)
     if n:
-        # every corner projected in one query (a point's projection does not depend on
-        # the others'), then each polygon's extent
-        polys = [np.asarray(p, float) for p in stalls.polygons_m]
-        sizes = np.array([len(p) for p in polys])
-        corners = np.concatenate(polys)
-        s, _ = frame.project(corners[:, 0], corners[:, 1])
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        s0, s1 = np.minimum.reduceat(s, starts), np.maximum.reduceat(s, starts)
+        # A stall's extent along the row is its front's (agent.detect.stallframe): an
+        # angled stall's slanted sides reach a pitch or more past it, into its neighbours.
+        sf = stall_frames(stalls, frame.project)
+        ends = np.concatenate([sf.front_a, sf.front_b])
+        s, _ = frame.project(ends[:, 0], ends[:, 1])
+        s0, s1 = np.minimum(s[:n], s[n:]), np.maximum(s[:n], s[n:])
     mids, _, _, depth = stall_fronts(stalls, frame)
     _, lf = frame.project(mids[:, 0], mids[:, 1])
     _, lc = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
@@ -495,7 +494,10 @@ def register_along_path(
     t_c = np.interp(centres, pass_s, pass_t)
     sig = params.register_prior_sigma_m
     rho = np.ones(n_win)
-    rho[1:] = np.exp(-np.abs(np.diff(t_c)) / params.register_bias_tau_s)
+    # along the pass, the placement error of the track changes as slowly as the track's
+    # own window lets it (a velocity-integrated track is rigid); between passes, as the bias
+    tau = params.register_track_tau_s if params.track_window_s > 0 else params.register_bias_tau_s
+    rho[1:] = np.exp(-np.abs(np.diff(t_c)) / tau)
     pitch = min(r.pitch for r in rows0)
     per_h = []  # (hypothesis, ll, ll_alias, mu, sig0)
     used = 0
@@ -767,6 +769,7 @@ def judge(
     """p_occupied for the stalls ``which`` (indices), and the evidence behind it."""
     unions = {side: _union(v) for side, v in gaps.items()}
     p = np.zeros(which.size)
+    zs = np.zeros(which.size)
     free = np.zeros(which.size)
     support = np.zeros(which.size)
     absl = np.abs(pt_l)
@@ -796,5 +799,6 @@ def judge(
         z = params.gap_weight * (params.gap_threshold - free[j]) + params.support_weight * (
             support[j] - 0.5
         )
+        zs[j] = z
         p[j] = 1.0 / (1.0 + np.exp(-z))
-    return p, {"free_fraction": free, "support": support}
+    return p, {"free_fraction": free, "support": support, "z": zs}

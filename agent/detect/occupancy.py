@@ -40,10 +40,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.detect import clustering, grouped, margins, matching, observed, thinning
+from agent.detect import (
+    clustering,
+    freespace,
+    grouped,
+    judgement,
+    margins,
+    matching,
+    observed,
+    thinning,
+)
 from agent.detect.filters import point_filters, row_filter
 from agent.detect.params import DetectParams, RegistrationHypothesis
 from agent.detect.pathframe import PathFrame
+from agent.detect.stallframe import StallFrames, stall_frames
 from agent.geo import track_smoothing
 from agent.io.stallmap import StallMapUtm
 from agent.points import Segment
@@ -147,12 +157,19 @@ def detect_segment(
     # with the pose it was placed from (agent.geo.track_smoothing)
     if params.track_window_s > 0:
         sx, sy = track_smoothing.smoothed_positions(poses, params.track_window_s)
+        sh = track_smoothing.smoothed_headings(
+            poses, params.heading_travel_m, params.heading_max_half_s
+        )
+        # every detection placed again from its pose on the smoothed track
+        px, py = np.interp(pts.t, poses.t, sx), np.interp(pts.t, poses.t, sy)
+        ph = np.interp(pts.t, poses.t, sh)
+        c, s_ = np.cos(ph), np.sin(ph)
         pts = dataclasses.replace(
             pts,
-            x_m=pts.x_m + np.interp(pts.t, poses.t, sx - poses.x_m),
-            y_m=pts.y_m + np.interp(pts.t, poses.t, sy - poses.y_m),
+            x_m=px + c * pts.fwd_m - s_ * pts.left_m,
+            y_m=py + s_ * pts.fwd_m + c * pts.left_m,
         )
-        poses = dataclasses.replace(poses, x_m=sx, y_m=sy)
+        poses = dataclasses.replace(poses, x_m=sx, y_m=sy, heading_rad=sh)
     frame = PathFrame.from_poses(poses)
     diag["path_m"] = round(frame.length_m, 1)
     s_pt, l_pt = frame.project(pts.x_m, pts.y_m)
@@ -468,8 +485,13 @@ def detect_segment(
         p = np.zeros(which.size)
         wsum = 0.0
         per_alias = []
+        rays = _Rays.of(pts, xy, poses, poses_c, veh, by_point.keep, noise_sd)
+        sf = stall_frames(_submap(near_map, which), frame.project)
         for off, w in aliases:
-            pk, _ = matching.judge(geo, which, off, 0.0, gap_s, s_pt[cp], l_pt[cp], n_car, params)
+            _, jd = matching.judge(geo, which, off, 0.0, gap_s, s_pt[cp], l_pt[cp], n_car, params)
+            ev = rays.evidence(_moved_along(sf, frame, geo.center[which] + off, off))
+            ray_z = judgement.ray_log_odds(ev, params.judge)
+            pk = judgement.p_occupied(ray_z, jd["z"], params.judge)
             p += w * pk
             wsum += w
             per_alias.append((off, w, pk))
@@ -555,6 +577,56 @@ def detect_segment(
             for i, g in enumerate(gaps_out)
         ]
     return SegmentResult(stalls_out, gaps_out, clusters, diag)
+
+
+@dataclass
+class _Rays:
+    """The segment's rays (sensor origin to return, in the map's frame) and its sensor
+    cycles, for the free-space evidence of stalls placed under any alias."""
+
+    origins: np.ndarray
+    points: np.ndarray
+    cycle_t: np.ndarray
+    cycle_sensor: np.ndarray
+    poses: object
+    mounts: list
+    noise_sd_m: float
+
+    @staticmethod
+    def of(
+        pts, xy, poses, poses_c, vehicle: VehicleConfig, keep: np.ndarray, noise_sd_m: float
+    ) -> _Rays:
+        n = max((s.id for s in vehicle.sensors), default=0) + 1
+        mx, my = np.zeros(n), np.zeros(n)
+        for s in vehicle.sensors:
+            mx[s.id], my[s.id] = s.x_m, s.y_m
+        sid = np.clip(pts.sensor.astype(np.int64), 0, n - 1)
+        heading = np.interp(pts.t, poses.t, poses.heading_rad)
+        org = freespace.sensor_origins(
+            xy[:, 0], xy[:, 1], pts.fwd_m, pts.left_m, mx[sid], my[sid], heading
+        )
+        cyc = np.unique(np.column_stack([pts.sensor.astype(float), pts.t]), axis=0)
+        mounts = [
+            (s.id, s.x_m, s.y_m, np.radians(s.yaw_deg), np.radians(s.fov_deg) / 2, s.range_m)
+            for s in vehicle.sensors
+        ]
+        return _Rays(org[keep], xy[keep], cyc[:, 1], cyc[:, 0], poses_c, mounts, noise_sd_m)
+
+    def evidence(self, sf: StallFrames):
+        counts = freespace.ray_counts(sf, self.origins, self.points, noise_sd_m=self.noise_sd_m)
+        pc = self.poses
+        expo = freespace.face_exposure(
+            sf, self.cycle_t, self.cycle_sensor, pc.t, pc.x_m, pc.y_m, pc.heading_rad, self.mounts
+        )
+        return freespace.StallEvidence(counts.hits, counts.passes, counts.spread_m, expo)
+
+
+def _moved_along(sf: StallFrames, frame: PathFrame, s_at: np.ndarray, off: float) -> StallFrames:
+    """The stalls' frames moved ``off`` metres along the path (a pitch alias)."""
+    if off == 0.0:
+        return sf
+    d = off * frame.tangent_at(s_at)
+    return dataclasses.replace(sf, front_a=sf.front_a + d, front_b=sf.front_b + d, mid=sf.mid + d)
 
 
 def _union_s(s0: np.ndarray, s1: np.ndarray, join_m: float = 0.5) -> list[tuple[float, float]]:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from agent.detect.judgement import JudgeParams
 
 KINDS = ("perpendicular", "parallel", "angled")
 
@@ -34,7 +36,11 @@ class DetectParams:
     # The fixes' offset from the integrated velocity, averaged over this many seconds,
     # places the track: the fix-to-fix noise and the bias's faster drift are taken out of
     # where the detections lie. 0 places them from the raw fixes.
-    track_window_s: float = 30.0
+    track_window_s: float = 120.0
+    # The heading that places each detection: the track's direction across this much
+    # travel (at most heading_max_half_s either side); see track_smoothing.
+    heading_travel_m: float = 3.0
+    heading_max_half_s: float = 5.0
     # -- filters (agent.detect.filters) --------------------------------------------------
     # A parked car has no ground speed. The radar's DynProp can call it "moving" (or a
     # passing car "stationary") when the ego-motion compensation is off, so both the flag
@@ -210,6 +216,11 @@ class DetectParams:
     # Gauss-Markov prior with this correlation time (consumer GPS: about a minute).
     register_window_m: float = 16.0
     register_bias_tau_s: float = 60.0
+    # ... but along one pass, placed from the velocity-integrated track (track_window_s),
+    # the placement error changes only as the track's integration drifts (a course a few
+    # tenths of a degree off) and as its window slides: windows 5 s apart may differ by
+    # ~0.2 m, not by the bias's metre a minute.
+    register_track_tau_s: float = 600.0
     # A stall is judged only where the probe drove along its row: the method measures
     # gaps along the row, and while the probe turns (a U-turn, a corner) the sensors sweep
     # a row at a slant, the path frame folds, and the pose's heading lags. Stalls whose
@@ -231,6 +242,8 @@ class DetectParams:
     # Stalls whose aisle-facing front is this deep inside the stall is what a sensor must
     # have seen for the stall to count as observed.
     observe_depth_m: float = 1.0
+    # -- judgement (agent.detect.judgement) -----------------------------------------------
+    judge: JudgeParams = field(default_factory=JudgeParams)
 
     def bandwidth(self, kind: str) -> float:
         return {

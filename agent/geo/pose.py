@@ -14,11 +14,18 @@ across +-pi, so that linear interpolation between two poses never spins the wron
   3. Without any course (a GGA-only receiver): the direction of the chord from the
      position where the heading was last set, once that chord is ``heading_baseline_m``
      long and was driven in at most baseline / ``min_speed_mps`` seconds.
-  4. Otherwise the last good heading is held. Below ~1 m/s the course over ground is noise
-     (at standstill it is anywhere in 0..360), and so is the displacement between fixes
-     (position noise of 0.3-1 m is larger than the distance moved). Holding is right
-     because a car cannot turn on the spot: its heading changes only as it moves, by at
-     most distance / minimum turning radius, and most low-speed time is standing still.
+  4. Creeping (below ``min_speed_mps``): the course comes from the Doppler velocity, whose
+     few cm/s are a few degrees of course at 0.5 m/s and anything at standstill; some
+     receivers track it down to walking pace, others freeze it or let it wander. So it
+     is taken when the probe moves at ``creep_course_speed_mps`` or faster and the
+     courses of the last ``creep_course_window`` fixes agree (their circular spread within
+     ``creep_course_spread_deg``); else the direction of the fixes' chord once it is
+     ``slow_start_baseline_m`` long, and otherwise the last good heading is held (the
+     displacement between two fixes is noise: their 0.3-1 m of jitter is more than the
+     distance moved). A heading held through a whole slow pass would turn its U-turn into
+     a straight line, and every detection after it with it. Holding is right for a
+     standing car: it cannot turn on the spot, its heading changes only as it moves, by at
+     most distance / minimum turning radius.
   5. A probe that creeps from the start (below ``min_speed_mps`` before any good heading:
      a 1 mph search along a lot) would have nothing to hold and place no detection at all.
      Its first heading is the chord of the fixes once it is ``slow_start_baseline_m`` long
@@ -83,6 +90,9 @@ class PoseTrack:
         heading_baseline_m: float = 2.0,
         slow_start_baseline_m: float = 5.0,
         slow_start_min_speed_mps: float = 0.2,
+        creep_course_speed_mps: float = 0.3,
+        creep_course_window: int = 10,
+        creep_course_spread_deg: float = 15.0,
     ):
         self.projection = projection
         self.antenna_x_m = float(antenna_x_m)
@@ -93,6 +103,10 @@ class PoseTrack:
         self.heading_baseline_m = heading_baseline_m
         self.slow_start_baseline_m = slow_start_baseline_m
         self.slow_start_min_speed_mps = slow_start_min_speed_mps
+        self.creep_course_speed_mps = creep_course_speed_mps
+        # circular spread s <-> mean resultant length R = exp(-s^2 / 2)
+        self._creep_min_r = math.exp(-0.5 * math.radians(creep_course_spread_deg) ** 2)
+        self._courses: deque[complex] = deque(maxlen=max(int(creep_course_window), 1))
         self.skips = SkipCounter()
         # Retained poses: rows t, x, y, heading, speed in a growable buffer, [start, end).
         self._buf = np.empty((5, 1024))
@@ -189,15 +203,23 @@ class PoseTrack:
             self._anchor = (t, x, y)
             return h_true
         fast = v >= self.min_speed_mps  # False for nan
-        if not math.isnan(h_course):
+        if math.isnan(h_course):
+            self._courses.clear()
+        else:
+            self._courses.append(complex(math.cos(h_course), math.sin(h_course)))
             if fast:
                 self._anchor = (t, x, y)
                 return h_course
-            if math.isnan(self._last_h):  # creeping from the start (see 5.)
-                return self._chord(
-                    t, x, y, self.slow_start_baseline_m, self.slow_start_min_speed_mps
-                )
-            return self._last_h
+            # creeping (see 4.): the course where the last ones agree
+            agree = len(self._courses) == self._courses.maxlen and (
+                abs(sum(self._courses)) / len(self._courses) >= self._creep_min_r
+            )
+            if v >= self.creep_course_speed_mps and agree:
+                self._anchor = (t, x, y)
+                return h_course
+            # else the chord (from the start too, see 5.), as long as a slow start's: the
+            # fixes' jitter at both ends of a 2 m chord is ten degrees
+            return self._chord(t, x, y, self.slow_start_baseline_m, self.slow_start_min_speed_mps)
         # No course at all: the chord from the anchor, once long enough.
         return self._chord(t, x, y, self.heading_baseline_m, self.min_speed_mps)
 

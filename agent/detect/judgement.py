@@ -1,0 +1,121 @@
+"""Each observed stall's P(occupied), from what the rays saw in it and from the gaps.
+
+The rays (agent.detect.freespace) give, per stall: the returns on its face band or in its
+body region (hits), the rays that crossed the body region and ended behind it (passes),
+and the sensor cycles its face lay in a field of view (exposure). Per exposed cycle a
+parked car's face yields a hit about a quarter of the time (one object per car and cycle,
+landing on its face or flank), an empty stall a few in a hundred (ground clutter, a
+neighbour's mirror); a ray through the body region is rare with a car in it (a multipath
+ghost, the position noise at its edge) and common without one when something stands
+behind it, and absent when nothing does. Counts of one stall's returns are strongly
+correlated from cycle to cycle, so each is a negative binomial, not a Poisson: its
+spread is what keeps one pass's evidence from being certain.
+
+What no count shows: a stall judged under a registration a pitch off, a car that came or
+went during the pass, a vehicle unlike a car. A small share of stalls (``misread_share``)
+is taken to show evidence that belongs to no state of its own; it bounds how sure a single
+pass can be, so that ``p_occupied`` keeps its meaning: of the stalls judged with p >= 0.9,
+nine in ten or more are occupied.
+
+The paper's gaps (SVM margins between clusters, agent.detect.margins) enter as a weaker
+second opinion: they cannot tell a car from whatever stands behind an empty stall, which
+is what the rays decide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import gammaln
+
+from agent.detect.freespace import StallEvidence
+
+
+@dataclass(frozen=True)
+class JudgeParams:
+    # Hits per exposed cycle with a car in the stall (its face or flank in view): the
+    # object list gives one point per car and cycle, on the face band about a quarter of
+    # the time; and the spread of that share from car to car (negative binomial shape).
+    car_hits_per_cycle: float = 0.27
+    car_hits_shape: float = 3.0
+    # ... and with the stall empty: ground clutter, a neighbour's mirror or overhang.
+    empty_hits_per_cycle: float = 0.02
+    empty_hits_shape: float = 1.0
+    # Rays through the body region and on behind it, per exposed cycle: with a car there,
+    # multipath ghosts and the edge of the position noise; empty, whatever stands behind
+    # (nothing, or a row of cars, a hedge, a wall): a wide spread.
+    car_passes_per_cycle: float = 0.03
+    car_passes_shape: float = 1.0
+    empty_passes_per_cycle: float = 0.25
+    empty_passes_shape: float = 0.5
+    # A floor under every expected count (a stall seen for a few cycles only).
+    count_floor: float = 0.3
+    # The share of stalls whose evidence speaks for neither state (see the module's
+    # docstring): it caps one pass's log-odds at about log(1 / misread_share).
+    misread_share: float = 0.03
+    # The share of stalls occupied before anything is seen: a lot by day.
+    prior_occupied: float = 0.6
+    # Weight of the gaps' log-odds (the paper's method) beside the rays'.
+    gap_weight: float = 0.3
+    # The returns inside a stall spread (noise taken out, as a face's length) over less
+    # than spot_m: one spot, whose hits are no car's; over face_min_m or more: a car's
+    # bumper or flank (a car seen only at its corner still shows a metre of its flank).
+    spot_m: float = 0.3
+    face_min_m: float = 1.0
+
+
+def nb_logpmf(k: np.ndarray, mean: np.ndarray, shape: float) -> np.ndarray:
+    """log P(k) of a negative binomial with this mean and shape (counts may be weighted,
+    so k need not be an integer)."""
+    k = np.asarray(k, float)
+    mean = np.maximum(np.asarray(mean, float), 1e-9)
+    r = float(shape)
+    return (
+        gammaln(k + r)
+        - gammaln(r)
+        - gammaln(k + 1.0)
+        + r * np.log(r / (r + mean))
+        + k * np.log(mean / (r + mean))
+    )
+
+
+def ray_log_likelihoods(
+    hits: np.ndarray, passes: np.ndarray, exposure: np.ndarray, params: JudgeParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """log P(counts | occupied), log P(counts | empty) per stall."""
+    x = np.asarray(exposure, float)
+    f = params.count_floor
+    occ = nb_logpmf(hits, params.car_hits_per_cycle * x + f, params.car_hits_shape) + nb_logpmf(
+        passes, params.car_passes_per_cycle * x + f, params.car_passes_shape
+    )
+    emp = nb_logpmf(hits, params.empty_hits_per_cycle * x + f, params.empty_hits_shape) + nb_logpmf(
+        passes, params.empty_passes_per_cycle * x + f, params.empty_passes_shape
+    )
+    return occ, emp
+
+
+def car_hits(ev: StallEvidence, params: JudgeParams) -> np.ndarray:
+    """The hits that a car's face can have given: all of them where the returns inside the
+    stall spread as a bumper or a flank does, fewer down to none where they are one spot
+    (a pole, a bollard, a sign in front of an empty stall)."""
+    lo, hi = params.spot_m, params.face_min_m
+    return ev.hits * np.clip((ev.spread_m - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
+
+
+def ray_log_odds(ev: StallEvidence, params: JudgeParams) -> np.ndarray:
+    """log P(occupied | counts) / P(empty | counts), the misread share and the prior in."""
+    lo, le = ray_log_likelihoods(car_hits(ev, params), ev.passes, ev.exposure, params)
+    m, pi = params.misread_share, params.prior_occupied
+    top = np.maximum(lo, le)
+    a, b = np.exp(lo - top), np.exp(le - top)
+    either = pi * a + (1.0 - pi) * b  # a misread stall's evidence: any stall's
+    num = pi * ((1.0 - m) * a + m * either)
+    den = (1.0 - pi) * ((1.0 - m) * b + m * either)
+    return np.log(np.maximum(num, 1e-300)) - np.log(np.maximum(den, 1e-300))
+
+
+def p_occupied(ray_z: np.ndarray, gap_z: np.ndarray, params: JudgeParams) -> np.ndarray:
+    """The rays' log-odds and the gaps' (weighted), as a probability."""
+    z = np.asarray(ray_z, float) + params.gap_weight * np.asarray(gap_z, float)
+    return 1.0 / (1.0 + np.exp(-z))
