@@ -3,7 +3,8 @@
 A FeatureCollection (RFC 7946) of the map's stall polygons (lon, lat), one feature a stall,
 with properties:
 
-- ``id``, ``kind``;
+- ``id``, ``kind``, ``group`` (the stall's lot or street: the map's, or derived from the
+  id, ``agent.fusion.mapview.derive_groups``);
 - ``p_occupied``: the belief predicted to the map's time ``t`` (it relaxes toward the prior
   as the last observation ages); ``occupied``: p_occupied >= 0.5;
 - ``last_seen`` (UTC epoch seconds, null if never) and ``last_seen_utc`` (ISO 8601),
@@ -13,13 +14,16 @@ with properties:
 
 Stalls that vehicles reported but the map does not know are features with a null
 geometry (RFC 7946 section 3.2), so that nothing fused is hidden. Foreign members on the
-collection: ``schema``, ``t`` and ``t_utc`` (the map's time), ``stalls_observed``.
+collection: ``schema``, ``t`` and ``t_utc`` (the map's time), ``stalls_observed``, and,
+where the stall map has them, ``lines``: its aisles and curbs as LineString Features
+(``properties.kind`` "aisle" or "curb"), kept out of ``features`` so that every feature
+is a stall.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -50,16 +54,20 @@ def build_geojson(
     stall_map,
     model_for: Callable[[str], StallModel],
     t: float,
+    groups: Sequence[str] | None = None,
 ) -> dict:
     """``belief_rows``: (stall_id, p_occupied, t, observations, last_judged, last_vehicle,
     last_seq) as ``agent.fusion.store`` keeps them; ``stall_map``: agent.io.stallmap.StallMap
-    or None."""
+    or None; ``groups``: each map stall's group (default: as the map names them)."""
     rows = {r[0]: r for r in belief_rows}
     feats = []
     ids = list(stall_map.ids) if stall_map is not None else []
     geom = {}
     kinds = {}
+    group_of = {}
     if stall_map is not None:
+        given = groups if groups is not None else stall_map.groups
+        group_of = dict(zip(stall_map.ids, given, strict=True))
         for sid, kind, ring in zip(
             stall_map.ids, stall_map.kinds, stall_map.polygons_lonlat, strict=True
         ):
@@ -73,7 +81,7 @@ def build_geojson(
     for sid in ids:
         model = model_for(sid)
         r = rows.get(sid)
-        props: dict = {"id": sid, "kind": kinds.get(sid)}
+        props: dict = {"id": sid, "kind": kinds.get(sid), "group": group_of.get(sid)}
         if r is None or r[2] is None:
             p_now, p_last, last, nobs, vehicle = model.markov.prior, None, None, 0, None
         else:
@@ -94,7 +102,7 @@ def build_geojson(
             }
         )
         feats.append({"type": "Feature", "id": sid, "properties": props, "geometry": geom.get(sid)})
-    return {
+    doc = {
         "type": "FeatureCollection",
         "schema": SCHEMA,
         "t": round(t, 3),
@@ -102,6 +110,20 @@ def build_geojson(
         "stalls_observed": observed,
         "features": feats,
     }
+    lines = getattr(stall_map, "lines", None)
+    if lines:
+        doc["lines"] = [
+            {
+                "type": "Feature",
+                "properties": {"kind": ln.kind},
+                "geometry": {
+                    "type": "LineString",
+                    "coordinates": [[round(float(x), 8), round(float(y), 8)] for x, y in ln.lonlat],
+                },
+            }
+            for ln in lines
+        ]
+    return doc
 
 
 def dumps(doc: dict) -> bytes:

@@ -151,6 +151,7 @@ class Ingestor:
         self.clock = clock
         self.max_future_s = max_future_s
         self.session: Counter[str] = Counter()  # this process's verdicts (committed or not)
+        self.changed: set[str] = set()  # stalls whose stored belief changed (take_changed)
 
     def restore(self) -> int:
         """Loads the beliefs and their recent history from the database (after a start)."""
@@ -181,6 +182,12 @@ class Ingestor:
             for key, (t, stalls) in self.store.recent_messages(since).items():
                 self.beliefs.restore_message(key, t, stalls)
         return n
+
+    def take_changed(self) -> set[str]:
+        """The stalls whose stored belief changed since the last call (the service calls
+        it after each commit: the map page's change cursor)."""
+        out, self.changed = self.changed, set()
+        return out
 
     def _count(self, kind: str, reason: str = "") -> None:
         self.store.bump(kind)
@@ -242,6 +249,7 @@ class Ingestor:
             )
         self.store.insert_observations(obs)
         self.store.put_beliefs(rows)
+        self.changed.update(r[0] for r in rows)
         revs = self.beliefs.take_revisions()
         if revs:
             # Earlier messages weighed again: their observations and their stalls' beliefs.
@@ -250,6 +258,7 @@ class Ingestor:
             )
             mine = {s["id"] for s in stalls}
             revised = sorted({r.stall_id for r in revs} - mine)
+            self.changed.update(revised)
             self.store.revise_beliefs(
                 (b.p_occupied, b.t, b.observations, sid)
                 for sid in revised

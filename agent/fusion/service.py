@@ -3,7 +3,10 @@
 One thread ingests: it waits on the datagram sockets, drains what is queued (up to a
 batch), checks and fuses each message and commits the batch in one SQLite transaction;
 every ``spool_interval_s`` it reads new records from the spool directories the same way.
-A second thread serves HTTP from read-only views of the database. The GeoJSON file is
+A second thread serves HTTP (``agent.fusion.http``: the map page, ``/free``, the GeoJSON)
+from read-only views of the database: after each commit the ingest thread records which
+stalls changed (``mapview.ChangeLog``); a request first brings the page's belief arrays
+(``mapview.BeliefTable``) up to date by reading those stalls' rows. The GeoJSON file is
 rewritten (atomically) every ``geojson_interval_s`` while anything changes, and at exit.
 
 Signals: SIGTERM / SIGINT stop after the current batch; SIGHUP reloads the key file (it
@@ -22,6 +25,7 @@ import selectors
 import signal
 import sqlite3
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,8 +35,10 @@ from agent.errors import InputError
 from agent.fusion import auth
 from agent.fusion.belief import BeliefMap, StallModel
 from agent.fusion.calibration import Calibration
+from agent.fusion.freespace import FreeQuery, rank_free
 from agent.fusion.geojson import build_geojson, dumps, write_geojson
 from agent.fusion.ingest import DatagramSource, Ingestor, SpoolReader
+from agent.fusion.mapview import BeliefTable, ChangeLog, MapGeometry, view_doc
 from agent.fusion.store import FusionStore, open_reader, read_beliefs, read_counters
 
 
@@ -94,6 +100,14 @@ class FusionService:
                 max_future_s=cfg.max_future_s,
             )
             self.restored = self.ingestor.restore()
+            # What the page and /free read, kept up to date by the change log.
+            self.geometry = MapGeometry.from_stall_map(cfg.stall_map)
+            self.table = BeliefTable(self.geometry, self.model_for)
+            self.changes = ChangeLog()
+            self._changes_lock = threading.Lock()  # the ingest thread records, HTTP reads
+            self._table_lock = threading.Lock()  # HTTP threads bring the table up to date
+            self._table_cursor: str | None = None
+            self._reader: sqlite3.Connection | None = None
             self._latest_t = max((b.t for b in self.beliefs.beliefs.values() if b.t), default=None)
             self.spool = SpoolReader(cfg.spool, settle_s=cfg.spool_settle_s, batch=cfg.batch)
             for spec in cfg.udp:
@@ -109,7 +123,7 @@ class FusionService:
                 from agent.fusion.http import MapServer
 
                 try:
-                    self.http = MapServer(cfg.http, self.map_bytes, self.stats)
+                    self.http = MapServer(cfg.http, self)
                 except ValueError as e:
                     raise InputError(cfg.http, str(e)) from None
                 except OSError as e:
@@ -167,11 +181,43 @@ class FusionService:
         finally:
             conn.close()
         return build_geojson(
-            rows, self.cfg.stall_map, self.model_for, self.map_time() if t is None else t
+            rows,
+            self.cfg.stall_map,
+            self.model_for,
+            self.map_time() if t is None else t,
+            self.geometry.groups,
         )
 
     def map_bytes(self, t: float | None = None) -> bytes:
         return dumps(self.map_doc(t))
+
+    def _sync_table(self, since: str | None = None) -> tuple[str, set[str] | None]:
+        """Brings the belief arrays up to the change log's cursor (hold ``_table_lock``);
+        returns that cursor and the stalls changed after ``since`` (None: all)."""
+        with self._changes_lock:
+            cursor, mine = self.changes.since(self._table_cursor)
+            _, theirs = self.changes.since(since)
+        if mine is None or mine:
+            if self._reader is None:
+                self._reader = open_reader(self.cfg.db)
+            full = mine is None or len(mine) > len(self.geometry) // 4
+            rows = read_beliefs(self._reader, None if full else mine)
+            self.table.load(rows, full=full)
+        self._table_cursor = cursor
+        return cursor, theirs
+
+    def view(self, since: str | None = None) -> dict:
+        """``/view.json``: the whole map for the page, or what changed since its cursor."""
+        with self._table_lock:
+            cursor, changed = self._sync_table(since)
+            idx = None if changed is None else self.table.indices(changed)
+            return view_doc(self.table, self.map_time(), cursor, idx, self.cfg.map_time)
+
+    def free(self, query: FreeQuery) -> dict:
+        """``/free``: the stalls near a point ranked by P(free) on arrival."""
+        with self._table_lock:
+            self._sync_table()
+            return rank_free(self.table, query, self.map_time())
 
     def stats(self) -> dict:
         conn = open_reader(self.cfg.db)
@@ -196,6 +242,7 @@ class FusionService:
             "storage_errors": self.storage_errors,
             "sources": {s.kind + ":" + s.address: s.received for s in self.sources},
             "spool_dirs": [str(d) for d in self.cfg.spool],
+            "http": self.http.counters() if self.http is not None else None,
             "uptime_s": round(time.time() - self.started, 1),
         }
 
@@ -225,6 +272,9 @@ class FusionService:
         except sqlite3.Error as e:
             self.storage_errors += 1
             self.log(f"storage error, batch not accepted: {e}")
+            self.ingestor.take_changed()
+            with self._changes_lock:
+                self.changes.reset()  # every page reloads what is stored
             self.beliefs.beliefs.clear()
             self.beliefs.history.clear()
             self.beliefs.likelihoods.clear()
@@ -235,6 +285,10 @@ class FusionService:
                 self.ingestor.restore()
             return 0
         self._last_commit_ok = True
+        changed = self.ingestor.take_changed()
+        if changed:
+            with self._changes_lock:
+                self.changes.record(changed)
         if n:
             self._dirty = True
         return n
@@ -313,6 +367,8 @@ class FusionService:
         for s in self.sources:
             sel.register(s.sock, selectors.EVENT_READ, s)
         if self.http is not None:
+            with self._table_lock:
+                self._sync_table()  # the first page and query need not load the map
             self.http.start()
         if self.cfg.spool:
             self.ingest_spool()
@@ -359,6 +415,10 @@ class FusionService:
         for s in self.sources:
             s.close()
         self.sources = []
+        if getattr(self, "_reader", None) is not None:
+            with contextlib.suppress(sqlite3.Error):
+                self._reader.close()
+            self._reader = None
         self.store.close()
 
     def __enter__(self) -> FusionService:

@@ -294,11 +294,23 @@ def open_reader(path: str | Path) -> sqlite3.Connection:
     return _connect(path, readonly=True)
 
 
-def read_beliefs(conn: sqlite3.Connection) -> list[tuple]:
-    return conn.execute(
-        "SELECT stall_id, p_occupied, t, observations, last_judged, last_vehicle, last_seq "
-        "FROM beliefs ORDER BY stall_id"
-    ).fetchall()
+_BELIEF_COLUMNS = "stall_id, p_occupied, t, observations, last_judged, last_vehicle, last_seq"
+_IDS_PER_QUERY = 500  # SQLite allows 32,766 bound parameters; smaller keeps each query quick
+
+
+def read_beliefs(conn: sqlite3.Connection, ids: Iterable[str] | None = None) -> list[tuple]:
+    """Every stall's belief row, or only those of ``ids``."""
+    if ids is None:
+        return conn.execute(f"SELECT {_BELIEF_COLUMNS} FROM beliefs ORDER BY stall_id").fetchall()
+    ids = sorted(set(ids))
+    rows = []
+    for k in range(0, len(ids), _IDS_PER_QUERY):
+        chunk = ids[k : k + _IDS_PER_QUERY]
+        marks = ",".join("?" * len(chunk))
+        rows += conn.execute(
+            f"SELECT {_BELIEF_COLUMNS} FROM beliefs WHERE stall_id IN ({marks})", chunk
+        ).fetchall()
+    return rows
 
 
 def read_counters(conn: sqlite3.Connection) -> dict[str, int]:

@@ -14,6 +14,11 @@ non-numeric or out-of-range coordinate, a self-intersecting outline, a duplicate
 skipped and counted with ``path: feature N (id ...)``, and the rest of the map is loaded. A
 file that is not JSON, or not a FeatureCollection, cannot be used at all: InputError.
 
+Optional, for the pictures of the fused map (``agent.fusion.mapview``): a stall's ``group``
+(its lot or street, also read from ``lot`` or ``street``), and LineString features of
+``kind`` ``aisle`` or ``curb`` (OSM: ``service=parking_aisle``, ``barrier=kerb``), kept
+as ``lines``; they are not stalls and are neither skipped nor counted.
+
 Rings are kept open in memory (the closing corner dropped) and closed again on writing.
 """
 
@@ -41,6 +46,20 @@ _OSM_KIND = {
     "echelon": "angled",
 }
 _OSM_KIND_KEYS = ("orientation", "parking:orientation", "parking_space", "parking")
+LINE_KINDS = ("aisle", "curb")
+_GROUP_KEYS = ("group", "lot", "street")
+# Bounds on what an aisle or curb feature may cost (they are drawn, not computed with).
+MAX_LINE_PARTS = 64
+MAX_LINE_CORNERS = 4096
+MAX_GROUP_LEN = 64
+
+
+@dataclass(frozen=True)
+class MapLine:
+    """An aisle or a curb of the map: an open polyline (k, 2) of (lon, lat)."""
+
+    kind: str  # one of LINE_KINDS
+    lonlat: np.ndarray
 
 
 @dataclass
@@ -52,10 +71,15 @@ class StallMap:
     polygons_lonlat: list[np.ndarray]
     # True where the kind was not given and was inferred from the shape (OSM stalls)
     kind_inferred: list[bool] = field(default_factory=list)
+    # each stall's lot or street as the map names it (None: not given)
+    groups: list[str | None] = field(default_factory=list)
+    lines: list[MapLine] = field(default_factory=list)  # aisles and curbs, where given
 
     def __post_init__(self) -> None:
         if not self.kind_inferred:
             self.kind_inferred = [False] * len(self.ids)
+        if not self.groups:
+            self.groups = [None] * len(self.ids)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -308,6 +332,57 @@ def _feature_id(feat: dict, props: dict, tags: dict):
     return None
 
 
+def _line_kind(props: dict, tags: dict) -> str | None:
+    if tags.get("amenity") == "parking_space":
+        return None
+    kind = props.get("kind")
+    if isinstance(kind, str) and kind.strip().lower() in LINE_KINDS:
+        return kind.strip().lower()
+    if tags.get("service") == "parking_aisle":
+        return "aisle"
+    if tags.get("barrier") == "kerb" or tags.get("kerb") is not None:
+        return "curb"
+    return None
+
+
+def _parse_lines(geom) -> list[np.ndarray]:
+    """The polylines of a LineString or MultiLineString (or a Polygon's outline, as OSM
+    maps some aisles), each (k, 2) of (lon, lat); [] if unusable."""
+    if not isinstance(geom, dict):
+        return []
+    coords = geom.get("coordinates")
+    typ = geom.get("type")
+    parts = (
+        [coords]
+        if typ == "LineString"
+        else coords
+        if typ in ("MultiLineString", "Polygon") and isinstance(coords, list)
+        else []
+    )
+    out = []
+    for part in parts[:MAX_LINE_PARTS]:
+        if not isinstance(part, list) or not 2 <= len(part) <= MAX_LINE_CORNERS:
+            continue
+        pts = []
+        for pos in part:
+            lon = _num(pos[0]) if isinstance(pos, list | tuple) and len(pos) >= 2 else None
+            lat = _num(pos[1]) if lon is not None else None
+            if lat is None or not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+                break
+            pts.append((lon, lat))
+        else:
+            out.append(np.array(pts, dtype=np.float64))
+    return out
+
+
+def _group(props: dict, tags: dict) -> str | None:
+    for key in _GROUP_KEYS:
+        v = props.get(key, tags.get(key))
+        if isinstance(v, str) and v.strip():
+            return v.strip()[:MAX_GROUP_LEN]
+    return None
+
+
 def load_stall_map(path: str | Path, skips: SkipCounter) -> StallMap:
     path = Path(path)
     try:
@@ -334,6 +409,8 @@ def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap
     ids: list[str] = []
     kinds: list[str | None] = []
     rings: list[np.ndarray] = []
+    groups: list[str | None] = []
+    lines: list[MapLine] = []
     seen: set[str] = set()
     for n, feat in enumerate(feats, 1):
         where = f"{path}: feature {n}"
@@ -345,6 +422,10 @@ def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap
             skips.skip("stall map: properties is not an object", where)
             continue
         tags = _osm_tags(props)
+        line_kind = _line_kind(props, tags)
+        if line_kind is not None:
+            lines += [MapLine(line_kind, part) for part in _parse_lines(feat.get("geometry"))]
+            continue
         native = "kind" in props
         osm = tags.get("amenity") == "parking_space"
         if not native and not osm:
@@ -379,11 +460,12 @@ def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap
         ids.append(sid)
         kinds.append(kind)
         rings.append(ring)
+        groups.append(_group(props, tags))
     inferred = [k is None for k in kinds]
     if any(inferred):
         guess = infer_kind(_local_metres(rings))
         kinds = [g if k is None else k for k, g in zip(kinds, guess, strict=True)]
-    return StallMap(ids, [str(k) for k in kinds], rings, inferred)
+    return StallMap(ids, [str(k) for k in kinds], rings, inferred, groups, lines)
 
 
 # -- writing -----------------------------------------------------------------------------
@@ -391,18 +473,32 @@ def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap
 
 def stall_map_to_geojson(stall_map: StallMap) -> dict:
     feats = []
-    for sid, kind, ring in zip(
-        stall_map.ids, stall_map.kinds, stall_map.polygons_lonlat, strict=True
+    for sid, kind, ring, group in zip(
+        stall_map.ids, stall_map.kinds, stall_map.polygons_lonlat, stall_map.groups, strict=True
     ):
         coords = [[float(lon), float(lat)] for lon, lat in ring]
         coords.append(coords[0])
         if polygon_area(np.asarray(ring)) < 0:  # RFC 7946: exterior rings counter-clockwise
             coords.reverse()
+        props = {"id": sid, "kind": kind}
+        if group is not None:
+            props["group"] = group
         feats.append(
             {
                 "type": "Feature",
-                "properties": {"id": sid, "kind": kind},
+                "properties": props,
                 "geometry": {"type": "Polygon", "coordinates": [coords]},
+            }
+        )
+    for line in stall_map.lines:
+        feats.append(
+            {
+                "type": "Feature",
+                "properties": {"kind": line.kind},
+                "geometry": {
+                    "type": "LineString",
+                    "coordinates": [[float(lon), float(lat)] for lon, lat in line.lonlat],
+                },
             }
         )
     return {"type": "FeatureCollection", "features": feats}
