@@ -5,6 +5,7 @@ client, a cap on connections)."""
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import json
 import math
@@ -246,10 +247,8 @@ def raw(url: str, data: bytes, timeout: float = 10.0) -> bytes:
     """Sends bytes on a fresh connection, returns what the server answered."""
     host, port = url.split("//")[1].rstrip("/").rsplit(":", 1)
     with socket.create_connection((host, int(port)), timeout=timeout) as s:
-        try:
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
             s.sendall(data)
-        except (BrokenPipeError, ConnectionResetError):
-            pass
         out = b""
         while True:
             try:

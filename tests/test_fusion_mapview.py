@@ -86,7 +86,7 @@ def test_opacity_fades_with_age_and_unseen_is_faintest():
     got = opacity(ages).tolist()
     a = AGE_OPACITY
     assert got == [a[0], a[0], a[1], a[1], a[3], a[3], a[4], a[4], UNSEEN_OPACITY]
-    assert list(a) == sorted(a, reverse=True) and UNSEEN_OPACITY < a[-1]
+    assert list(a) == sorted(a, reverse=True) and a[-1] > UNSEEN_OPACITY
 
 
 # -- groups -------------------------------------------------------------------------------
