@@ -58,7 +58,8 @@ def build_geojson(
 ) -> dict:
     """``belief_rows``: (stall_id, p_occupied, t, observations, last_judged, last_vehicle,
     last_seq) as ``agent.fusion.store`` keeps them; ``stall_map``: agent.io.stallmap.StallMap
-    or None; ``groups``: each map stall's group (default: as the map names them)."""
+    or None; ``groups``: each map stall's group (default: derived from the map, as
+    ``agent.fusion.mapview.derive_groups`` does)."""
     rows = {r[0]: r for r in belief_rows}
     feats = []
     ids = list(stall_map.ids) if stall_map is not None else []
@@ -66,8 +67,11 @@ def build_geojson(
     kinds = {}
     group_of = {}
     if stall_map is not None:
-        given = groups if groups is not None else stall_map.groups
-        group_of = dict(zip(stall_map.ids, given, strict=True))
+        if groups is None:
+            from agent.fusion.mapview import MapGeometry  # it reads this module
+
+            groups = MapGeometry.from_stall_map(stall_map).groups
+        group_of = dict(zip(stall_map.ids, groups, strict=True))
         for sid, kind, ring in zip(
             stall_map.ids, stall_map.kinds, stall_map.polygons_lonlat, strict=True
         ):

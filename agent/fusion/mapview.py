@@ -247,9 +247,7 @@ class BeliefTable:
         self.prior = np.array([m.markov.prior for m in models], float).reshape(n)
         self.rate_per_s = np.array([m.markov.rate_per_s for m in models], float).reshape(n)
         self.not_in_map: set[str] = set()
-        self.group_names = sorted(set(geom.groups), key=_natural)
-        code = {g: k for k, g in enumerate(self.group_names)}
-        self.group_code = np.array([code[g] for g in geom.groups], dtype=np.int64)
+        self.group_names, self.group_code = groups_code(geom.groups)
         self.reset()
 
     def reset(self) -> None:
@@ -295,42 +293,48 @@ class BeliefTable:
 
 
 def group_counts(table: BeliefTable, t: float) -> dict:
-    """Per lot or street (and in total): stalls, likely free (p < 0.5), likely occupied,
-    never seen, and the expected number free (the sum of P(free), unseen ones at their
-    prior)."""
-    p = table.p_at(t)
-    seen = ~np.isnan(table.t0)
-    names, g = table.group_names, table.group_code
+    """Per lot or street (and in total) at ``t``: see ``count_by_group``."""
+    return count_by_group(table.group_names, table.group_code, table.p_at(t), ~np.isnan(table.t0))
+
+
+def count_by_group(names: Sequence[str], code: np.ndarray, p: np.ndarray, seen: np.ndarray) -> dict:
+    """Stalls, likely free (observed, p < 0.5), likely occupied, never seen, and the
+    expected number free (the sum of P(free), unseen stalls at their prior), per group
+    (``code[i]``: stall i's index in ``names``) and in total."""
     m = len(names)
 
     def count(mask) -> np.ndarray:
-        return np.bincount(g, weights=mask.astype(float), minlength=m)
+        return np.bincount(code, weights=mask.astype(float), minlength=m)
 
-    stalls = np.bincount(g, minlength=m)
-    free = count(seen & (p < 0.5))
-    occ = count(seen & (p >= 0.5))
-    unseen = count(~seen)
-    exp_free = np.bincount(g, weights=1.0 - p, minlength=m)
-    rows = [
-        {
+    free, occ = seen & (p < 0.5), seen & (p >= 0.5)
+    columns = (
+        np.bincount(code, minlength=m),
+        count(free),
+        count(occ),
+        count(~seen),
+        np.bincount(code, weights=1.0 - p, minlength=m),
+    )
+
+    def entry(name, n, f, o, u, e) -> dict:
+        return {
             "group": name,
-            "stalls": int(stalls[k]),
-            "free": int(free[k]),
-            "occupied": int(occ[k]),
-            "unseen": int(unseen[k]),
-            "expected_free": round(float(exp_free[k]), 1),
+            "stalls": int(n),
+            "free": int(f),
+            "occupied": int(o),
+            "unseen": int(u),
+            "expected_free": round(float(e), 1),
         }
-        for k, name in enumerate(names)
-    ]
-    total = {
-        "group": "all",
-        "stalls": int(len(p)),
-        "free": int((seen & (p < 0.5)).sum()),
-        "occupied": int((seen & (p >= 0.5)).sum()),
-        "unseen": int((~seen).sum()),
-        "expected_free": round(float((1.0 - p).sum()), 1),
-    }
+
+    rows = [entry(name, *(c[k] for c in columns)) for k, name in enumerate(names)]
+    total = entry("all", len(p), free.sum(), occ.sum(), (~seen).sum(), (1.0 - p).sum())
     return {"groups": rows, "total": total}
+
+
+def groups_code(groups: Sequence[str]) -> tuple[list[str], np.ndarray]:
+    """The group names in natural order and each stall's index among them."""
+    names = sorted(set(groups), key=_natural)
+    index = {g: k for k, g in enumerate(names)}
+    return names, np.array([index[g] for g in groups], dtype=np.int64)
 
 
 def _natural(text: str) -> list:
