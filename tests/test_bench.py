@@ -39,10 +39,16 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
     code = main(["bench", "--quick", "--work", str(tmp_path / "work")])
     out = capsys.readouterr().out
     assert code in (0, 1), out  # 1: some target failed; 2 would be a broken measurement
-    for head in ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency"):
+    heads = ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency", "(e) The")
+    for head in heads:
         assert head in out
     # every target gets its verdict, in its section and again in the summary
-    for target in ("replay >= 100x real time, pilot", "peak memory of", "latency p95 <= 200 ms"):
+    for target in (
+        "replay >= 100x real time, pilot",
+        "peak memory of",
+        "latency p95 <= 200 ms",
+        "/free within 300 m of a 20,000-stall map",
+    ):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
         assert all(ln.split()[0] in ("PASS", "FAIL") for ln in lines), lines

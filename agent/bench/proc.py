@@ -46,6 +46,7 @@ TASKS = {
     "replay": "agent.bench.replay_speed:child",
     "baseline": "agent.bench.baseline:child",
     "latency": "agent.bench.latency:child",
+    "mapquery": "agent.bench.mapquery:child",
 }
 _REPO = Path(__file__).resolve().parents[2]
 

@@ -3,7 +3,9 @@
 Targets (issue 4, on this machine's size, one core):
 - replay at least 100 times faster than real time (every trip of section b);
 - a segment's close to its message within 200 ms at p95, segments of up to 50,000 points;
-- peak memory of a 60-minute trip within 10 % of a 10-minute trip's.
+- peak memory of a 60-minute trip within 10 % of a 10-minute trip's;
+- (issue 17) the fusion service's ``/free`` within 300 m of a 20,000-stall map in under
+  50 ms at p95, over HTTP on loopback (section e).
 Issue 4's item 1 (mean-shift >= 100x scikit-learn at 10,000 points, >= 1000x at 50,000) is
 checked in section a, against measured or estimated scikit-learn times (said which).
 """
@@ -18,11 +20,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.bench import clustering, latency, memory, replay_speed
+from agent.bench import clustering, latency, mapquery, memory, replay_speed
 from agent.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy
 from agent.bench.trips import SimSpec, default_work_dir, shipped_trips, simulated_trip
 
-SECTIONS = ("clustering", "replay", "memory", "latency")
+SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery")
 
 
 @dataclass
@@ -407,6 +409,56 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
 # -- the run --------------------------------------------------------------------------------
 
 
+# -- (e) ------------------------------------------------------------------------------------
+
+
+def section_mapquery(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
+    from agent.bench.proc import run_task
+
+    rep.line()
+    rep.line(
+        "(e) The fusion service's /free on a 20,000-stall map (100 lots of 200 stalls over "
+        "2 km x 2 km, 15,000 with a belief), HTTP on loopback, server and client on one CPU"
+    )
+    n = 30 if cfg.quick else 200
+    r = run_task("mapquery", {"queries": n}, settings, timeout=600)
+    if r is None:
+        raise RuntimeError("the map query bench did not finish in 600 s")
+    rep.line(
+        f"    set-up {_fmt_s(r['build_s'])} (map, index, restore); the first query, which "
+        f"loads the arrays: {_fmt_s(r['cold_s'])}"
+    )
+    rep.line(
+        f"    {'request':<36} {'n':>4}  {'p50':>8}  {'p95':>8}  {'max':>8}  {'x /healthz':>10}"
+    )
+    base = r["healthz"]["p50_s"]
+    rows = (
+        ("/healthz (the HTTP floor, baseline)", r["healthz"]),
+        (f"/free 300 m (~{r['in_radius_300']:,} stalls in it)", r["free_300"]),
+        (f"/free 2000 m (~{r['in_radius_2000']:,} stalls)", r["free_2000"]),
+        ("/free 300 m after a 20-stall commit", r["free_after_commit"]),
+        ("ranking only (in process)", r["rank"]),
+        ("  its search: k-d tree", r["search_tree"]),
+        ("  its search: scan of every stall", r["search_scan"]),
+    )
+    for label, s in rows:
+        rep.line(
+            f"    {label:<36} {s['n']:>4}  {_fmt_s(s['p50_s']):>8}  {_fmt_s(s['p95_s']):>8}  "
+            f"{_fmt_s(s['max_s']):>8}  {_fmt_x(s['p50_s'] / base):>10}"
+        )
+    speedup = r["search_scan"]["p50_s"] / r["search_tree"]["p50_s"]
+    rep.line(
+        f"    the k-d tree finds the stalls in 300 m {_fmt_x(speedup)} faster than the scan "
+        "(p50), the same stalls"
+    )
+    p95 = r["free_300"]["p95_s"]
+    rep.target(
+        f"/free within 300 m of a 20,000-stall map < {mapquery.TARGET_P95_S * 1e3:.0f} ms p95",
+        p95 < mapquery.TARGET_P95_S,
+        f"p95 {_fmt_s(p95)}, after a commit {_fmt_s(r['free_after_commit']['p95_s'])}",
+    )
+
+
 def run_bench(cfg: BenchConfig, out: Callable[[str], None] = print) -> int:
     """Runs the chosen sections; returns 0 when every target passed, 1 when one failed, 2
     when a measurement itself failed (the other sections still run)."""
@@ -442,6 +494,8 @@ def run_bench(cfg: BenchConfig, out: Callable[[str], None] = print) -> int:
                 guarded("memory", section_memory, cfg, settings, rep, short, long, ours_res)
     if "latency" in want:
         guarded("latency", section_latency, cfg, settings, rep)
+    if "mapquery" in want:
+        guarded("mapquery", section_mapquery, cfg, settings, rep)
     rep.line()
     rep.line(f"Summary ({time.monotonic() - t0:.0f} s):")
     for name, ok, detail in rep.verdicts:

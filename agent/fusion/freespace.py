@@ -98,14 +98,16 @@ def rank_free(table: BeliefTable, q: FreeQuery, now: float) -> dict:
     dist = great_circle_m(q.lat, q.lon, lonlat[:, 1], lonlat[:, 0])
     keep = dist <= q.radius_m
     idx, dist, lonlat = idx[keep], dist[keep], lonlat[keep]
+    n_in = int(len(idx))
     t_arrival = now + q.eta_s
     p_free = 1.0 - table.p_at(t_arrival, idx)
+    top = np.lexsort((idx, dist, -p_free))[: q.limit]
+    idx, dist, lonlat, p_free = idx[top], dist[top], lonlat[top], p_free[top]
     p_free_now = 1.0 - table.p_at(now, idx)
-    order = np.lexsort((idx, dist, -p_free))[: q.limit]
     out = []
-    for rank, k in enumerate(order, 1):
-        i = int(idx[k])
-        t0 = table.t0[i]
+    for rank, i in enumerate(idx.tolist(), 1):
+        k = rank - 1
+        t0 = float(table.t0[i])
         seen = not math.isnan(t0)
         out.append(
             {
@@ -120,7 +122,7 @@ def rank_free(table: BeliefTable, q: FreeQuery, now: float) -> dict:
                 "p_free_now": round(float(p_free_now[k]), 4),
                 "observed": seen,
                 "age_s": round(max(now - t0, 0.0), 1) if seen else None,
-                "last_seen_utc": iso_utc(float(t0)) if seen else None,
+                "last_seen_utc": iso_utc(t0) if seen else None,
                 "last_vehicle": table.vehicle[i],
                 "observations": int(table.nobs[i]),
             }
@@ -138,6 +140,6 @@ def rank_free(table: BeliefTable, q: FreeQuery, now: float) -> dict:
             "eta_s": q.eta_s,
             "limit": q.limit,
         },
-        "in_radius": int(len(idx)),
+        "in_radius": n_in,
         "stalls": out,
     }
