@@ -8,7 +8,6 @@ from __future__ import annotations
 import contextlib
 import gzip
 import json
-import math
 import socket
 import threading
 import time
@@ -17,6 +16,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from fusion_by_hand import CALIBRATION, PRIOR, by_hand
 
 from agent.errors import SkipCounter
 from agent.fusion import http as fhttp
@@ -30,29 +30,6 @@ REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "replay_logs" / "lot" / "map.geojson"
 T = 1_715_695_200.0  # the service's clock: fixed, so that beliefs can be computed by hand
 KEY = b"k" * 32
-CALIBRATION = """\
-schema = "parkagent.calibration/1"
-[kinds.perpendicular]
-type1 = 0.1
-type2 = 0.2
-prior_occupancy = 0.5
-turnover_per_h = 2.0
-"""
-PRIOR, RATE = 0.5, 2.0 / 3600.0 / (2 * 0.5 * 0.5)  # Markov.from_turnover, by hand
-L_OCC = (0.9, 0.2)  # (p(judged occupied | occupied), p(judged occupied | free))
-L_FREE = (0.1, 0.8)
-
-
-def by_hand(obs: list[tuple[float, bool]], t: float) -> float:
-    """P(occupied) at t after the judgements (time, occupied): predict, then Bayes."""
-    p, last = PRIOR, None
-    for ti, occ in obs:
-        if last is not None:
-            p = PRIOR + (p - PRIOR) * math.exp(-RATE * (ti - last))
-        lo, lf = L_OCC if occ else L_FREE
-        p = p * lo / (p * lo + (1 - p) * lf)
-        last = ti
-    return PRIOR + (p - PRIOR) * math.exp(-RATE * (t - last))
 
 
 def message(seq: int, t_end: float, stalls: dict[str, bool], vid: str = "probe-01") -> dict:

@@ -6,7 +6,6 @@ new message seen on the page without a reload, a screenshot kept."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import select
 import shutil
@@ -16,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from fusion_by_hand import CALIBRATION, PRIOR, by_hand
 
 from agent.errors import SkipCounter
 from agent.fusion.auth import add_key, sign
@@ -28,16 +28,6 @@ REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "replay_logs" / "lot" / "map.geojson"
 CHROMIUM = shutil.which("chromium")
 CHROMEDRIVER = shutil.which("chromedriver")
-CALIBRATION = """\
-schema = "parkagent.calibration/1"
-[kinds.perpendicular]
-type1 = 0.1
-type2 = 0.2
-prior_occupancy = 0.5
-turnover_per_h = 2.0
-"""
-PRIOR, RATE = 0.5, 2.0 / 3600.0 / (2 * 0.5 * 0.5)  # Markov.from_turnover, by hand
-LIK = {True: (0.9, 0.2), False: (0.1, 0.8)}  # judged occupied / free: (p(z|occ), p(z|free))
 CHANGE_LIMIT_S = 60.0  # generous for a loaded machine; the page's own interval is checked
 
 if not (CHROMIUM and CHROMEDRIVER):
@@ -51,18 +41,6 @@ from selenium import webdriver  # noqa: E402
 from selenium.webdriver.chrome.service import Service as DriverService  # noqa: E402
 from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
-
-
-def by_hand(obs: list[tuple[float, bool]], t: float) -> float:
-    """P(occupied) at t after the judgements (time, occupied): Markov decay, then Bayes."""
-    p, last = PRIOR, None
-    for ti, occ in sorted(obs):
-        if last is not None:
-            p = PRIOR + (p - PRIOR) * math.exp(-RATE * (ti - last))
-        lo, lf = LIK[occ]
-        p = p * lo / (p * lo + (1 - p) * lf)
-        last = ti
-    return p if last is None else PRIOR + (p - PRIOR) * math.exp(-RATE * (t - last))
 
 
 def expected_look(obs: list[tuple[float, bool]], t: float) -> tuple[str, float]:

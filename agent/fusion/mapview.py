@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from agent.fusion.belief import StallModel, predict_array
 from agent.fusion.geojson import iso_utc
+from agent.io.stallmap import polygon_centroid
 
 VIEW_SCHEMA = "parkagent.mapview/1"
 
@@ -149,18 +150,6 @@ def derive_groups(
     return [str(g) for g in out]
 
 
-def _centroid(ring: np.ndarray) -> np.ndarray:
-    o = ring.mean(axis=0)
-    q = ring - o
-    x, y = q[:, 0], q[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    a = cross.sum() / 2.0
-    if abs(a) < 1e-12:
-        return o
-    return o + np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * a)
-
-
 @dataclass
 class MapGeometry:
     """The stall map once: ids, kinds, groups; outlines and lines in metres east/north of
@@ -197,7 +186,7 @@ class MapGeometry:
             float((allpts[:, 1].min() + allpts[:, 1].max()) / 2),
         )
         rings_m = [to_local(r, origin) for r in rings]
-        centres_m = np.array([_centroid(r) for r in rings_m])
+        centres_m = np.array([polygon_centroid(r) for r in rings_m])
         centroid_lonlat = from_local(centres_m, origin)
         groups = derive_groups(stall_map.ids, stall_map.groups, centres_m)
         tree = cKDTree(unit_vectors(centroid_lonlat[:, 1], centroid_lonlat[:, 0]))
