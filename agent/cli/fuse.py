@@ -19,9 +19,10 @@ def add_parser(sub) -> None:
             "replayed (a vehicle's seq seen before) messages and counts each kind; fuses "
             "every stall judgement into a per-stall Bayesian belief (measurement model from "
             "a calibration file, decay toward the prior by a Markov model of arrivals and "
-            "departures); keeps its state in SQLite (WAL); serves the map as GeoJSON over "
-            "HTTP (/map.geojson, /stats) and as a file. With --simulate: the many-cars "
-            "simulation instead."
+            "departures); keeps its state in SQLite (WAL); serves the map over HTTP (a page "
+            "at /, the stalls near a point ranked by P(free) at /free, /map.geojson, /stats: "
+            "docs/http.md) and as a GeoJSON file. With --simulate: the many-cars simulation "
+            "instead."
         ),
         epilog=(
             "examples:\n"
@@ -80,7 +81,11 @@ def add_parser(sub) -> None:
         metavar="DIR",
         help="read spool files (*.msgpack, recursively) from DIR (repeatable)",
     )
-    p.add_argument("--http", metavar="HOST:PORT", help="serve /map.geojson and /stats here")
+    p.add_argument(
+        "--http",
+        metavar="HOST:PORT",
+        help="serve the map page (/), /free, /map.geojson and /stats here",
+    )
     p.add_argument("--geojson", metavar="FILE", help="keep the map in this GeoJSON file")
     p.add_argument(
         "--geojson-interval",
