@@ -231,7 +231,7 @@ class FrontEnd:
 
 class SegmentProcessor:
     """A closed segment in, its occupancy message out: the statistics (clustering,
-    margins, matching) and the message building. Safe to run on a worker thread: it
+    margins, registration, judgement) and the message building. Safe to run on a worker thread: it
     shares nothing mutable with the FrontEnd but the seq counter it owns."""
 
     def __init__(
@@ -241,10 +241,12 @@ class SegmentProcessor:
         detect_params=None,
         seq_start: int = 1,
         seq_source: Callable[[], int] | None = None,
+        mean_shift=None,
     ):
         from agent.detect.params import DetectParams
 
         self.vehicle = vehicle
+        self.mean_shift = mean_shift  # the clustering to run (None: the detector's own)
         self.stall_map = stall_map  # agent.io.stallmap.StallMap in lon/lat, or None
         self.detect_params = detect_params or DetectParams()
         # The daemon passes a durable counter (agent.state.SeqCounter) so that seq never
@@ -267,8 +269,10 @@ class SegmentProcessor:
         from agent.messages import build_message
 
         map_utm = self._stall_map_utm(projection)
-        params = self.memory.params_for(segment, self.detect_params)
-        result = detect_segment(segment, self.vehicle, map_utm, params)
+        priors = self.memory.priors_for(segment, self.detect_params.registration)
+        result = detect_segment(
+            segment, self.vehicle, map_utm, self.detect_params, priors, self.mean_shift
+        )
         self.memory.update(segment, result)
         msg = build_message(
             self.vehicle.vehicle_id, self._seq_source(), segment, result, projection
@@ -297,9 +301,12 @@ class Pipeline:
         seq_start: int = 1,
         projection: UtmProjection | None = None,
         keep_results: bool = False,
+        mean_shift=None,
     ):
         self.front = FrontEnd(vehicle, projection, segmenter_params)
-        self.processor = SegmentProcessor(vehicle, stall_map, detect_params, seq_start)
+        self.processor = SegmentProcessor(
+            vehicle, stall_map, detect_params, seq_start, mean_shift=mean_shift
+        )
         self.emit = emit
         self.keep_results = keep_results
         self.results: list[tuple[Segment, object, dict]] = []

@@ -16,7 +16,6 @@ from agent.bench.baseline import (
     SklearnMeanShift,
     baseline_params,
     replay_baseline,
-    sklearn_clustering,
     stall_states,
 )
 from agent.bench.proc import ChildSettings
@@ -116,23 +115,31 @@ def test_frame_decoder_matches_the_agents_decoder(small_trip):
     assert np.allclose(a.prob_exist, b.prob_exist, equal_nan=True)
 
 
-def test_sklearn_clustering_is_swapped_in_and_restored():
+def test_the_baseline_clusters_with_scikit_learn_injected():
     import agent.detect.clustering as cl
-    import agent.detect.meanshift as ms
+    from agent.detect.occupancy import detect_segment
+    from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 
     before = cl.mean_shift
-    with sklearn_clustering() as fn:
-        assert isinstance(cl.mean_shift, SklearnMeanShift) and ms.mean_shift is fn
-        X = clustering.lot_row_points(150, seed=3)
-        labels, centres = cl.mean_shift(X, 2.0)
-        assert labels.shape == (150,) and centres.shape[1] == 2 and fn.calls == 1
-    assert cl.mean_shift is before and ms.mean_shift is before
+    fn = SklearnMeanShift()
+    X = clustering.lot_row_points(150, seed=3)
+    labels, centres = fn(X, 2.0)
+    assert labels.shape == (150,) and centres.shape[1] == 2 and fn.calls == 1
+    rows = [Row(1, "perpendicular", 5.0, 6, 2.5, [True, False, True, True, False, True])]
+    seg = synth_segment(rows, 0.0, 30.0, seed=2)
+    m, _ = stall_map(rows)
+    ours = detect_segment(seg, six_srr_vehicle(), m)
+    theirs = detect_segment(seg, six_srr_vehicle(), m, baseline_params(), mean_shift=fn)
+    assert fn.calls >= 2  # the row's side was clustered through scikit-learn
+    assert cl.mean_shift is before  # and nothing was swapped in the detector's modules
+    assert [s.occupied for s in theirs.stalls] == [s.occupied for s in ours.stalls]
 
 
 def test_baseline_params_use_the_plain_svm():
-    p = baseline_params()
+    p = baseline_params().margins
     assert p.svm_nu == 0.0  # C-SVC, SVC(kernel="linear")
     assert p.svm_max_points >= 1 << 20  # on every point of the two clusters
+    assert not p.svm_fast_fit  # the estimator's own fit
 
 
 def test_lot_row_points_shape():

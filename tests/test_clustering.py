@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agent.detect.clustering import persistent
-from agent.detect.params import DetectParams
+from agent.detect.params import ClusterParams
 
 
 def persistent_reference(xy: np.ndarray, expected: float, face_m: float, params) -> np.ndarray:
@@ -24,7 +24,7 @@ def persistent_reference(xy: np.ndarray, expected: float, face_m: float, params)
 @pytest.mark.parametrize("floor", [1, 2])
 def test_persistent_matches_brute_force(seed, expected, floor):
     rng = np.random.default_rng(seed)
-    params = DetectParams(persistence_min_neighbours=floor)
+    params = ClusterParams(persistence_min_neighbours=floor)
     # dense car faces, sparse ghosts, exact duplicates, and a grid of points exactly r apart
     faces = rng.normal(0, [0.6, 0.3], (1500, 2)) + rng.integers(0, 8, (1500, 1)) * [2.65, 0]
     ghosts = rng.uniform([-5, -5], [25, 8], (300, 2))
@@ -38,7 +38,7 @@ def test_persistent_matches_brute_force(seed, expected, floor):
 
 
 def test_persistent_small_inputs():
-    params = DetectParams()
+    params = ClusterParams()
     assert persistent(np.zeros((0, 2)), 10.0, 1.8, params).shape == (0,)
     assert not persistent(np.array([[1.0, 2.0]]), 10.0, 1.8, params).any()
 
@@ -46,14 +46,14 @@ def test_persistent_small_inputs():
 def test_a_sparse_flank_is_kept_and_a_lone_return_dropped():
     # A parallel car's flank as two side radars alone report it: a return every ~0.45 m
     # along 4.5 m, 5 cm across; and one return 3 m from anything.
-    params = DetectParams()
+    params = ClusterParams()
     flank = np.column_stack([np.arange(10) * 0.45, np.tile([0.0, 0.05], 5)])
     lone = np.array([[10.0, 3.0]])
     ok = persistent(np.concatenate([flank, lone]), 13.6, 4.5, params)
     assert ok[:10].all()
     assert not ok[10]
     # with a floor of two others, the flank's two ends would go (each has one neighbour)
-    two = persistent(flank, 13.6, 4.5, DetectParams(persistence_min_neighbours=2))
+    two = persistent(flank, 13.6, 4.5, ClusterParams(persistence_min_neighbours=2))
     assert not two[0] and not two[-1] and two[1:-1].all()
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from agent.detect import filters, grouped, matching
+from agent.detect import filters, grouped, registration, stallframe
 from agent.detect.pathframe import PathFrame
 from agent.detect.stallframe import stall_frames
 from agent.io.stallmap import StallMapUtm
@@ -91,7 +91,7 @@ def test_stall_geometry_is_per_polygon_projection():
         speed_mps=np.full(t.size, 3.0),
     )
     frame = PathFrame.from_poses(poses)
-    geo = matching.stall_geometry(stalls, frame)
+    geo = stallframe.stall_geometry(stalls, frame)
     sf = stall_frames(stalls, frame.project)
     for i in range(len(stalls)):
         # a stall's extent along the path is its front's: the side that faces the path
@@ -105,7 +105,7 @@ def test_column_logsumexp_is_scipys():
     a = rng.normal(0, 50, (120, 90))
     a[:, 3] = -np.inf  # a column no state reaches
     a[5:, 4] = -np.inf
-    got = matching._logsumexp_cols(a)
+    got = registration._logsumexp_cols(a)
     want = logsumexp(a, axis=0)
     assert got[3] == -np.inf and np.isfinite(got[4])
     fin = np.isfinite(want)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.detect import freespace, matching
+from agent.detect import freespace, stallframe
 from agent.detect.pathframe import PathFrame
 from agent.detect.stallframe import stall_frames
 from agent.io.stallmap import StallMapUtm
@@ -62,7 +62,7 @@ def test_an_angled_stall_takes_its_frame_from_its_sides_not_its_bounding_rectang
     assert sf.width_m[0] == pytest.approx(3.0 * math.sin(a))  # across a car's axis
     assert sf.depth_m[0] == pytest.approx(5.5)
     # along the row it spans its front (the row's pitch), not front + the sides' slant
-    geo = matching.stall_geometry(stalls, frame)
+    geo = stallframe.stall_geometry(stalls, frame)
     assert geo.s1[0] - geo.s0[0] == pytest.approx(3.0, abs=1e-6)
 
 

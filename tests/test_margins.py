@@ -141,11 +141,18 @@ def test_percentile_of_sorted_is_numpys():
                 assert percentile_sorted(v, q) == float(np.percentile(v, q))
 
 
-def test_baseline_fits_with_the_estimator():
-    from agent.bench.baseline import sklearn_clustering
+def test_the_estimators_own_fit_when_asked():
+    """fast_fit=False (the baseline's) goes through SVC.fit, input validation and all: the
+    same margins, and no use of the fast path."""
+    from unittest import mock
+
     from agent.detect import margins
 
-    before = margins._FAST_OK
-    with sklearn_clustering():
-        assert margins._FAST_OK is False
-    assert margins._FAST_OK is before
+    rng = np.random.default_rng(3)
+    a = np.column_stack([rng.uniform(0, 2, 80), rng.normal(0, 0.2, 80)])
+    b = np.column_stack([rng.uniform(4, 6, 80), rng.normal(0, 0.2, 80)])
+    fast = margins.svm_gap(a, b, np.array([1.0, 0.0]), 1.0, 300, 0.0)
+    with mock.patch.object(margins, "_libsvm_fit", side_effect=AssertionError("fast path")):
+        plain = margins.svm_gap(a, b, np.array([1.0, 0.0]), 1.0, 300, 0.0, fast_fit=False)
+    assert plain.method == fast.method == "svm"
+    assert plain.length_m == pytest.approx(fast.length_m, abs=1e-9)

@@ -9,7 +9,7 @@ import pytest
 
 from agent.detect.memory import RegistrationMemory
 from agent.detect.occupancy import SegmentResult, StallJudgement, detect_segment
-from agent.detect.params import DetectParams
+from agent.detect.params import DetectParams, RegistrationParams, SegmentPriors
 from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 from agent.points import Poses, ProjectedPoints, Segment
 
@@ -41,29 +41,29 @@ def _result(bias_xy, t_end, aliases, stalls, pitch=2.6) -> SegmentResult:
     )
 
 
-def test_nothing_known_leaves_the_params_alone():
-    p = DetectParams()
-    assert RegistrationMemory().params_for(_segment(0.0, 10.0), p) is p
+def test_nothing_known_gives_no_priors():
+    assert RegistrationMemory().priors_for(_segment(0.0, 10.0)) == SegmentPriors()
 
 
 def test_the_bias_and_the_stalls_are_carried_on():
     mem = RegistrationMemory()
     res = _result((1.2, -0.4), 100.0, [(0.0, 1.0, {"A": 0.99, "B": 0.02})], {"A": 0.99})
     mem.update(_segment(60.0, 101.0), res)
-    params = mem.params_for(_segment(130.0, 160.0), DetectParams())
-    (h,) = params.register_hypotheses
+    rp = RegistrationParams()
+    priors = mem.priors_for(_segment(130.0, 160.0), rp)
+    (h,) = priors.hypotheses
     assert h.weight == pytest.approx(1.0)
     # the bias as it was, and when: the registration carries it on to each stretch
     assert h.prior_xy == pytest.approx((1.2, -0.4)) and h.prior_t == 100.0
     # the single-prior fields: decayed to this segment's start, the spread grown
-    rho = np.exp(-30.0 / params.register_bias_tau_s)
-    assert params.register_prior_xy == pytest.approx((1.2 * rho, -0.4 * rho))
-    assert mem.registration_sd_m < params.register_prior_xy_sigma_m < params.register_prior_sigma_m
+    rho = np.exp(-30.0 / rp.bias_tau_s)
+    assert priors.prior_xy == pytest.approx((1.2 * rho, -0.4 * rho))
+    assert mem.registration_sd_m < priors.prior_xy_sigma_m < rp.prior_sigma_m
     prior = dict(h.stall_prior)
     # kept off certainty (an earlier judgement errs now and then), a little turnover
     assert 0.85 < prior["A"] < 0.9 and 0.1 < prior["B"] < 0.15
     # an hour later a stall has about even odds of having changed... towards 0.5
-    later = dict(mem.params_for(_segment(3700.0, 3710.0)).register_hypotheses[0].stall_prior)
+    later = dict(mem.priors_for(_segment(3700.0, 3710.0)).hypotheses[0].stall_prior)
     assert abs(later["A"] - 0.5) < abs(prior["A"] - 0.5)
 
 
@@ -79,7 +79,7 @@ def test_an_unsure_pass_leaves_each_alias_as_a_hypothesis():
     mem = RegistrationMemory()
     aliases = [(0.0, 0.6, {"A": 0.9}), (2.6, 0.4, {"A": 0.1}), (-2.6, 0.001, {"A": 0.5})]
     mem.update(_segment(0.0, 30.0), _result((-1.0, 0.0), 30.0, aliases, {"A": 0.58}))
-    hs = mem.params_for(_segment(40.0, 60.0)).register_hypotheses
+    hs = mem.priors_for(_segment(40.0, 60.0)).hypotheses
     assert len(hs) == 2  # the negligible alias is dropped
     assert sum(h.weight for h in hs) == pytest.approx(1.0)
     (a, b) = sorted(hs, key=lambda h: -h.weight)
@@ -89,7 +89,7 @@ def test_an_unsure_pass_leaves_each_alias_as_a_hypothesis():
     assert dict(a.stall_prior)["A"] > 0.8 and dict(b.stall_prior)["A"] < 0.2
     # folded into one: the chosen alias, its doubt in the spread
     one = dataclasses.replace(mem, alias_hypotheses=False)
-    (h,) = one.params_for(_segment(40.0, 60.0)).register_hypotheses
+    (h,) = one.priors_for(_segment(40.0, 60.0)).hypotheses
     assert h.prior_xy[0] == pytest.approx(-1.0) and h.prior_sigma_m > 1.0
 
 
@@ -97,7 +97,7 @@ def test_old_stalls_are_forgotten():
     mem = RegistrationMemory(max_age_s=100.0)
     mem.update(_segment(0.0, 10.0), _result((0.0, 0.0), 10.0, [(0.0, 1.0, {})], {"A": 0.9}))
     mem.update(_segment(500.0, 510.0), _result((0.0, 0.0), 510.0, [(0.0, 1.0, {})], {"B": 0.9}))
-    prior = dict(mem.params_for(_segment(520.0, 530.0)).register_hypotheses[0].stall_prior)
+    prior = dict(mem.priors_for(_segment(520.0, 530.0)).hypotheses[0].stall_prior)
     assert "B" in prior and "A" not in prior
 
 
@@ -117,24 +117,27 @@ def test_a_second_pass_with_a_bias_past_half_a_pitch():
         return sum(1 for s in res.stalls if s.occupied != truth[s.id])
 
     # a receiver of 1 m rms: the prior that makes the nearer alias the likelier one
-    base = DetectParams(register_prior_sigma_m=1.0)
+    base = DetectParams(registration=RegistrationParams(prior_sigma_m=1.0))
     mem = RegistrationMemory()
-    r1 = detect_segment(s1, VEHICLE, m, mem.params_for(s1, base))
+    r1 = detect_segment(s1, VEHICLE, m, base, mem.priors_for(s1, base.registration))
     mem.update(s1, r1)
     assert wrong(r1) == 0
-    p2 = mem.params_for(s2, base)
-    r2 = detect_segment(s2, VEHICLE, m, p2)
+    pr2 = mem.priors_for(s2, base.registration)
+    r2 = detect_segment(s2, VEHICLE, m, base, pr2)
     assert abs(r2.diagnostics["registration"]["shift_along_m"] - 1.6) < 0.3
     assert wrong(r2) == 0
     # the row's ends alone do it too
-    alone = detect_segment(s2, VEHICLE, m, dataclasses.replace(p2, register_hypotheses=()))
+    alone = detect_segment(s2, VEHICLE, m, base)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - 1.6) < 0.3
     # without the ends, the carried bias alone does not do it, the carried stalls do
-    cut = dataclasses.replace(p2, register_row_end_m=-2.0)
-    alone = detect_segment(s2, VEHICLE, m, dataclasses.replace(cut, register_hypotheses=()))
+    cut = dataclasses.replace(
+        base, registration=dataclasses.replace(base.registration, row_end_m=-2.0)
+    )
+    bias_only = dataclasses.replace(pr2, hypotheses=())
+    alone = detect_segment(s2, VEHICLE, m, cut, bias_only)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - (1.6 - 2.6)) < 0.3
     assert wrong(alone) >= 3
-    r2 = detect_segment(s2, VEHICLE, m, cut)
+    r2 = detect_segment(s2, VEHICLE, m, cut, pr2)
     assert abs(r2.diagnostics["registration"]["shift_along_m"] - 1.6) < 0.3
     assert wrong(r2) == 0
 
@@ -172,7 +175,7 @@ def test_the_measured_change_tightens_the_carried_bias():
     nxt = Segment(1, ProjectedPoints.empty(), poses.take(t >= 10.0), "end")
     mem.update(nxt, SegmentResult(diagnostics={"registration": {"points_used": 0}}))
     later = Segment(2, ProjectedPoints.empty(), poses.take(t >= 15.0), "end")
-    (h,) = mem.params_for(later).register_hypotheses
+    (h,) = mem.priors_for(later).hypotheses
     assert h.prior_t == pytest.approx(15.0)
     # the bias process alone expects the 0.2 m it was, decayed; the velocity measured
     # a change of ~1.5 m; fused, the prior moves most of the way
@@ -182,7 +185,7 @@ def test_the_measured_change_tightens_the_carried_bias():
     gap = Segment(2, ProjectedPoints.empty(), poses.take(t >= 18.0), "end")
     mem2 = RegistrationMemory()
     mem2.update(first, res)
-    (h2,) = mem2.params_for(gap).register_hypotheses
+    (h2,) = mem2.priors_for(gap).hypotheses
     assert h2.prior_xy[0] == pytest.approx(0.2) and h2.prior_t == pytest.approx(4.0)
 
 
@@ -203,7 +206,7 @@ def test_the_measured_change_weighs_the_last_passs_aliases():
         mem.update(turn, SegmentResult(diagnostics={"registration": {"points_used": 0}}))
         later = Segment(2, ProjectedPoints.empty(), poses.take(t >= 25.0), "end")
         # the bias process of a 1 m rms receiver (the figures above are its)
-        hs = mem.params_for(later, DetectParams(register_prior_sigma_m=1.0)).register_hypotheses
+        hs = mem.priors_for(later, RegistrationParams(prior_sigma_m=1.0)).hypotheses
         return {bool(h.prior_xy[0] > 1.5): h.weight for h in hs}  # True: the 2.9 m alias
 
     held = weights(0.0)

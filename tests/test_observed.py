@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.detect import observed
+from agent.detect import observed, stallframe
 from agent.detect.pathframe import PathFrame
 from agent.points import Poses
 from agent.vehicle import load_vehicle
@@ -179,12 +179,12 @@ def real_segments():
 def test_real_segments(real_segments):
     for seg, vehicle, smap in real_segments:
         frame = PathFrame.from_poses(seg.poses)
-        got = observed.stall_fronts(smap, frame)
+        got = stallframe.rectangle_fronts(smap, frame.project)
         want = fronts_reference(smap, frame)
         for g, w in zip(got, want, strict=True):
             assert np.array_equal(g, w)
         assert np.array_equal(
-            observed.hidden_behind(smap, frame, got[0]), hidden_reference(smap, frame, want[0])
+            stallframe.hidden_behind(smap, frame, got[0]), hidden_reference(smap, frame, want[0])
         )
         # the sensors' view of the stalls' fronts and of a line along the row
         dense = observed.dense_poses(seg.poses)

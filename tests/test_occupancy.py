@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agent.detect.occupancy import detect_segment
-from agent.detect.params import DetectParams
+from agent.detect.params import DetectParams, RegistrationParams
 from agent.detect.pathframe import PathFrame
 from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 from agent.points import Poses, ProjectedPoints, Segment
@@ -200,12 +200,16 @@ def test_path_frame_follows_a_bend():
     assert np.hypot(mid[0], mid[1] - 40) < 40
 
 
-def test_params_are_a_frozen_dataclass():
+def test_params_are_frozen_dataclasses_per_stage():
     p = DetectParams()
-    assert p.bandwidth("perpendicular") == 2.0 and p.bandwidth("parallel") == 4.5
-    assert p.pitch("perpendicular") == 2.6 and p.pitch("parallel") == 6.5
+    assert p.clustering.bandwidth("perpendicular") == 2.0
+    assert p.clustering.bandwidth("parallel") == 4.5
+    assert p.margins.pitch("perpendicular") == 2.6 and p.margins.pitch("parallel") == 6.5
+    assert p.filters.row_depth("angled") == 5.0
     q = dataclasses.replace(p, default_kind="parallel")
     assert q.default_kind == "parallel" and p.default_kind == "perpendicular"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.clustering.min_void_m = 1.0  # type: ignore[misc]
 
 
 def test_a_turn_reports_no_stalls():
@@ -299,5 +303,7 @@ def test_what_stands_on_the_islands_past_a_rows_ends_is_no_car(bias, seed):
     assert abs(res.diagnostics["registration"]["shift_along_m"] - bias) < 0.3
     assert res.diagnostics["registration_points_dropped"] > 100
     assert errors(res, truth)[:2] == (0, 0)
-    naive = detect_segment(seg, VEHICLE, m, DetectParams(register_max_depth_m=0.0))
+    naive = detect_segment(
+        seg, VEHICLE, m, DetectParams(registration=RegistrationParams(max_depth_m=0.0))
+    )
     assert abs(naive.diagnostics["registration"]["shift_along_m"] - bias) > 2.0

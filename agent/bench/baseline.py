@@ -28,7 +28,6 @@ over the processing time (the bench says "first X s of the trip, extrapolated").
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import re
 import time
@@ -285,35 +284,19 @@ class SklearnMeanShift:
         return ms.labels_, ms.cluster_centers_
 
 
-@contextlib.contextmanager
-def sklearn_clustering():
-    """Within the block, the detector clusters with scikit-learn (both names it may use),
-    and its SVMs are fitted with the estimator's own ``fit`` (agent.detect.margins otherwise
-    skips fit's input validation, which the straightforward pipeline does not)."""
-    import agent.detect.clustering as clustering
-    import agent.detect.margins as margins
-    import agent.detect.meanshift as meanshift
-
-    fn = SklearnMeanShift()
-    saved = (clustering.mean_shift, meanshift.mean_shift, margins._FAST_OK)
-    clustering.mean_shift = fn
-    meanshift.mean_shift = fn
-    margins._FAST_OK = False
-    try:
-        yield fn
-    finally:
-        clustering.mean_shift, meanshift.mean_shift, margins._FAST_OK = saved
-
-
 def baseline_params(params=None):
     """The detector's parameters with the SVM step made the plain one: C-SVC on every point
-    of the two clusters."""
+    of the two clusters, fitted with the estimator's own ``fit`` (input validation and
+    all)."""
     from agent.detect.params import DetectParams
 
     params = params or DetectParams()
-    names = {f.name for f in dataclasses.fields(params)}
-    change = {"svm_nu": 0.0, "svm_max_points": 1 << 30}
-    return dataclasses.replace(params, **{k: v for k, v in change.items() if k in names})
+    return dataclasses.replace(
+        params,
+        margins=dataclasses.replace(
+            params.margins, svm_nu=0.0, svm_max_points=1 << 30, svm_fast_fit=False
+        ),
+    )
 
 
 # -- the pipeline --------------------------------------------------------------------------
@@ -335,62 +318,60 @@ def replay_baseline(
     vehicle = load_vehicle(trip.vehicle)
     stall_map = load_stall_map(trip.map, skips) if trip.map is not None else None
     messages: list[dict] = []
-    with sklearn_clustering() as ms:
-        pipe = Pipeline(vehicle, stall_map, detect_params=baseline_params())
-        # The agent's front end, with the per-frame decoder in place of its own.
-        pipe.front.decoder = FrameDecoder(pipe.front.profile)
-        fix_rows = iter_fixes(trip.gps)
-        pending: list[tuple] = []  # one fix read ahead
-        first_fix: list[float] = []
-        last_fix = [np.nan]
-        exhausted = [False]
+    ms = SklearnMeanShift()
+    pipe = Pipeline(vehicle, stall_map, detect_params=baseline_params(), mean_shift=ms)
+    # The agent's front end, with the per-frame decoder in place of its own.
+    pipe.front.decoder = FrameDecoder(pipe.front.profile)
+    fix_rows = iter_fixes(trip.gps)
+    pending: list[tuple] = []  # one fix read ahead
+    first_fix: list[float] = []
+    last_fix = [np.nan]
+    exhausted = [False]
 
-        def push_fixes_until(t: float) -> None:
-            rows = []
-            while not exhausted[0]:
-                if not pending:
-                    nxt = next(fix_rows, None)
-                    if nxt is None:
-                        exhausted[0] = True
-                        break
-                    pending.append(nxt)
-                row = pending[0]
-                key = row[1] if np.isfinite(row[1]) else row[0]
-                if key > t:
+    def push_fixes_until(t: float) -> None:
+        rows = []
+        while not exhausted[0]:
+            if not pending:
+                nxt = next(fix_rows, None)
+                if nxt is None:
+                    exhausted[0] = True
                     break
-                rows.append(pending.pop())
-            if rows:
-                if not first_fix:
-                    first_fix.append(rows[0][0])
-                last_fix[0] = rows[-1][0]
-                messages.extend(pipe.push_fixes(_fixes(rows)))
+                pending.append(nxt)
+            row = pending[0]
+            key = row[1] if np.isfinite(row[1]) else row[0]
+            if key > t:
+                break
+            rows.append(pending.pop())
+        if rows:
+            if not first_fix:
+                first_fix.append(rows[0][0])
+            last_fix[0] = rows[-1][0]
+            messages.extend(pipe.push_fixes(_fixes(rows)))
 
-        capped = False
-        frames: list[tuple] = []
-        slice_end = None
-        for t, cid, data in iter_frames(trip.radar):
-            if slice_end is None:
-                slice_end = t + 1.0
-                t_first = t
-            if max_trip_s is not None and t - t_first > max_trip_s:
-                capped = True
-            if t >= slice_end or capped:
-                push_fixes_until(frames[-1][0] + GPS_LEAD_S)
-                messages.extend(pipe.push_frames(_batch(FrameBatch, frames)))
-                frames = []
-                slice_end = t + 1.0
-                if capped or (
-                    max_wall_s is not None and time.process_time() - c_start > max_wall_s
-                ):
-                    capped = True
-                    break
-            frames.append((t, cid, data))
-        if frames and not capped:
+    capped = False
+    frames: list[tuple] = []
+    slice_end = None
+    for t, cid, data in iter_frames(trip.radar):
+        if slice_end is None:
+            slice_end = t + 1.0
+            t_first = t
+        if max_trip_s is not None and t - t_first > max_trip_s:
+            capped = True
+        if t >= slice_end or capped:
             push_fixes_until(frames[-1][0] + GPS_LEAD_S)
             messages.extend(pipe.push_frames(_batch(FrameBatch, frames)))
-        if not capped:
-            push_fixes_until(np.inf)
-        messages.extend(pipe.close())
+            frames = []
+            slice_end = t + 1.0
+            if capped or (max_wall_s is not None and time.process_time() - c_start > max_wall_s):
+                capped = True
+                break
+        frames.append((t, cid, data))
+    if frames and not capped:
+        push_fixes_until(frames[-1][0] + GPS_LEAD_S)
+        messages.extend(pipe.push_frames(_batch(FrameBatch, frames)))
+    if not capped:
+        push_fixes_until(np.inf)
+    messages.extend(pipe.close())
     elapsed = time.process_time() - c_start
     wall = time.perf_counter() - t_start
     front = pipe.front

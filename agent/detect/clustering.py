@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 
 from agent.detect.grouped import groups, percentiles
 from agent.detect.meanshift import mean_shift
-from agent.detect.params import DetectParams
+from agent.detect.params import ClusterParams
 from agent.points import Poses, ProjectedPoints
 from agent.vehicle import VehicleConfig
 
@@ -101,6 +101,7 @@ def cluster_side(
     min_void_m: float = 0.0,
     noise_sd_m: float = 0.0,
     min_face_m: float = 0.0,
+    mean_shift=mean_shift,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Mean-shift of one side's points, clusters split at voids along the row.
 
@@ -117,7 +118,8 @@ def cluster_side(
     top of that. The face is that of a uniform one with the cluster's noise-free spread
     (its 10-90 percentile spread as a standard deviation, so that a few stray points do
     not widen it). The pieces a split leaves are parts of one object, each judged by the
-    plain extent only. Centres are the mean of each kept cluster's points."""
+    plain extent only. Centres are the mean of each kept cluster's points. ``mean_shift``:
+    the flat-kernel mean-shift to run, (xy, bandwidth) -> (labels, centres)."""
     if xy.shape[0] == 0:
         return np.empty(0, int), np.empty((0, 2)), np.empty(0, int), 0
     origin = xy.mean(axis=0)
@@ -161,15 +163,15 @@ def position_noise_sd(poses: Poses, frame_left_m: np.ndarray, radar_sd_m: float 
     return float(np.hypot(1.4826 * mad, radar_sd_m))
 
 
-def void_length(expected: float, face_m: float, params: DetectParams) -> float:
+def void_length(expected: float, face_m: float, params: ClusterParams) -> float:
     """The shortest empty stretch that splits a cluster: several times the mean spacing
     of one car's returns along its face, never below ``params.min_void_m``."""
     spacing = face_m / max(expected, 1.0)
     return max(params.min_void_m, params.void_spacings * spacing)
 
 
-def persistent(xy: np.ndarray, expected: float, face_m: float, params: DetectParams) -> np.ndarray:
-    """Points with enough neighbours to be a persistent reflector (see DetectParams).
+def persistent(xy: np.ndarray, expected: float, face_m: float, params: ClusterParams) -> np.ndarray:
+    """Points with enough neighbours to be a persistent reflector (see ClusterParams).
 
     A car's ``expected`` points spread over its face (face_m along the row) and ~0.6 m
     across it (radar noise and the reference point's wander), so one of them has about
@@ -197,5 +199,5 @@ def persistent(xy: np.ndarray, expected: float, face_m: float, params: DetectPar
     return ok
 
 
-def min_cluster_points(expected: float, params: DetectParams) -> int:
+def min_cluster_points(expected: float, params: ClusterParams) -> int:
     return max(params.min_cluster_points, int(np.ceil(params.min_cluster_fraction * expected)))

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from agent.detect.params import DetectParams
+from agent.detect.params import FilterParams
 from agent.io.stallmap import StallMapUtm
 from agent.points import Poses, ProjectedPoints
 from agent.radar.detections import DYNPROP_CROSSING_MOVING, DYNPROP_MOVING, DYNPROP_ONCOMING
@@ -106,7 +106,7 @@ def near_face(s: np.ndarray, absl: np.ndarray, window_m: float = 20.0) -> np.nda
 
 
 def point_filters(
-    points: ProjectedPoints, left: np.ndarray, poses: Poses, params: DetectParams
+    points: ProjectedPoints, left: np.ndarray, poses: Poses, params: FilterParams
 ) -> FilterResult:
     """The tests that look at each point alone (its motion, the radar's confidence, the
     probe's turning, its distance from the path): the same whatever the map says, so a
@@ -148,10 +148,11 @@ def row_filter(
     left: np.ndarray,
     stalls: StallMapUtm | None,
     side_kind: dict[int, str],
-    params: DetectParams,
+    params: FilterParams,
 ) -> FilterResult:
     """``base`` (point_filters' result) and the points off the rows: far from every stall
-    with a map, behind the row's nearest face without one. ``base`` is not changed."""
+    with a map, behind the row's nearest face without one (``side_kind``: the parking kind
+    per side, +1 left, -1 right). ``base`` is not changed."""
     keep = base.keep.copy()
     removed = dict(base.removed)
     n = len(points)
@@ -166,26 +167,10 @@ def row_filter(
             if sel.size < 10:
                 continue
             face = near_face(s[sel], absl[sel])
-            depth = params.row_depth(side_kind.get(side, params.default_kind))
+            depth = params.row_depth(side_kind[side])
             mask[sel] = absl[sel] > face + depth
         reason = "behind the row"
     hit = keep & mask
     removed[reason] = int(hit.sum())
     keep[hit] = False
     return FilterResult(keep, removed)
-
-
-def filter_points(
-    points: ProjectedPoints,
-    s: np.ndarray,
-    left: np.ndarray,
-    poses: Poses,
-    stalls: StallMapUtm | None,
-    side_kind: dict[int, str],
-    params: DetectParams,
-) -> FilterResult:
-    """``s``, ``left``: the points in the path frame. ``side_kind``: the parking kind per
-    side (+1 left, -1 right), for the depth of a row. Both stages: point_filters, then
-    row_filter."""
-    base = point_filters(points, left, poses, params)
-    return row_filter(base, points, s, left, stalls, side_kind, params)

@@ -17,9 +17,13 @@ is taken to show evidence that belongs to no state of its own; it bounds how sur
 pass can be, so that ``p_occupied`` keeps its meaning: of the stalls judged with p >= 0.9,
 nine in ten or more are occupied.
 
-The paper's gaps (SVM margins between clusters, agent.detect.margins) enter as a weaker
-second opinion: they cannot tell a car from whatever stands behind an empty stall, which
-is what the rays decide.
+The paper's gaps enter as a weaker second opinion (``gap_log_odds``): the share of the
+stall's extent along the row inside a free gap (the SVM margins between clusters, and the
+free stretches before the first and after the last cluster that the sensors swept), and
+the support: clustered points in the middle of its extent against what a car gives, times
+how far they spread across that middle (a car's face fills its stall's width, a bollard
+does not). They cannot tell a car from whatever stands behind an empty stall, which is
+what the rays decide.
 """
 
 from __future__ import annotations
@@ -30,6 +34,24 @@ import numpy as np
 from scipy.special import gammaln
 
 from agent.detect.freespace import StallEvidence
+from agent.detect.stallframe import StallGeometry
+
+
+@dataclass(frozen=True)
+class GapParams:
+    # log-odds = gap_weight (gap_threshold - free share) + support_weight (support - 0.5)
+    gap_threshold: float = 0.55
+    gap_weight: float = 8.0
+    support_weight: float = 3.0
+    # The support counts clustered returns in the middle of a stall's extent (this share
+    # of it): a car parked there covers it, a neighbour spills a few decimetres over.
+    support_core_fraction: float = 0.5
+    # Full support: this share of the points one car gives, spread over half the middle's
+    # bins of this width.
+    support_points_fraction: float = 0.15
+    cover_bin_m: float = 0.25
+    # The support's returns lie from this far in front of the stall's front line.
+    support_front_m: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -119,3 +141,69 @@ def p_occupied(ray_z: np.ndarray, gap_z: np.ndarray, params: JudgeParams) -> np.
     """The rays' log-odds and the gaps' (weighted), as a probability."""
     z = np.asarray(ray_z, float) + params.gap_weight * np.asarray(gap_z, float)
     return 1.0 / (1.0 + np.exp(-z))
+
+
+def union(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The union of intervals (a, b) as sorted, disjoint ones."""
+    out: list[list[float]] = []
+    for a, b in sorted((min(a, b), max(a, b)) for a, b in intervals):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]
+
+
+def covered_fraction(s0: float, s1: float, intervals: list[tuple[float, float]]) -> float:
+    """The share of [s0, s1] that disjoint ``intervals`` cover."""
+    if s1 <= s0:
+        return 0.0
+    tot = 0.0
+    for a, b in intervals:
+        tot += max(0.0, min(b, s1) - max(a, s0))
+    return min(tot / (s1 - s0), 1.0)
+
+
+def gap_log_odds(
+    geo: StallGeometry,
+    which: np.ndarray,
+    shift_along: float,
+    gaps: dict[int, list[tuple[float, float]]],
+    pt_s: np.ndarray,
+    pt_l: np.ndarray,
+    n_car: dict[int, float],
+    params: GapParams,
+) -> tuple[np.ndarray, dict]:
+    """The gaps' log-odds of occupied for the stalls ``which`` (indices into ``geo``,
+    moved ``shift_along`` along the path), from the gaps per side (s intervals) and the
+    clustered points (s, l), and the evidence behind it."""
+    unions = {side: union(v) for side, v in gaps.items()}
+    z = np.zeros(which.size)
+    free = np.zeros(which.size)
+    support = np.zeros(which.size)
+    absl = np.abs(pt_l)
+    side_of = np.where(pt_l >= 0, 1, -1)
+    edge = 0.5 * (1.0 - params.support_core_fraction)
+    for j, k in enumerate(which):
+        side = int(geo.side[k])
+        s0, s1 = geo.s0[k] + shift_along, geo.s1[k] + shift_along
+        ext = s1 - s0
+        free[j] = covered_fraction(s0, s1, unions.get(side, []))
+        a, b = s0 + edge * ext, s1 - edge * ext
+        inside = (
+            (side_of == side)
+            & (pt_s >= a)
+            & (pt_s <= b)
+            & (absl >= geo.front[k] - params.support_front_m)
+            & (absl <= geo.front[k] + geo.depth[k])
+        )
+        # enough returns, and spread across the stall as a car's face spreads them
+        ref = max(params.support_points_fraction * n_car.get(side, 0.0), 1.0)
+        nb = max(1, int(round((b - a) / params.cover_bin_m)))
+        hit = np.unique(np.clip(((pt_s[inside] - a) / (b - a) * nb).astype(int), 0, nb - 1))
+        spread = min(hit.size / nb / 0.5, 1.0)
+        support[j] = min(float(inside.sum()) / ref, 1.0) * spread
+        z[j] = params.gap_weight * (params.gap_threshold - free[j]) + params.support_weight * (
+            support[j] - 0.5
+        )
+    return z, {"free_fraction": free, "support": support}

@@ -59,10 +59,12 @@ def svm_gap(
     c: float = 1.0,
     max_points: int = 300,
     nu: float = 0.0,
+    fast_fit: bool = True,
 ) -> MarginGap:
     """The free stretch between cluster A and cluster B, B after A along the row
     direction ``u`` (unit, (2,)). Points are (n, 2) world coordinates. ``nu`` > 0 fits the
-    nu-SVM (at most that fraction of points inside the margin), else C-SVC with ``c``."""
+    nu-SVM (at most that fraction of points inside the margin), else C-SVC with ``c``.
+    ``fast_fit`` False: the estimator's own fit, input validation and all."""
     u = np.asarray(u, float)
     u = u / np.hypot(u[0], u[1])
     nrm = np.array([-u[1], u[0]])
@@ -102,7 +104,7 @@ def svm_gap(
         svm = NuSVC(kernel="linear", nu=nu_ok)
     else:
         svm = SVC(kernel="linear", C=c)
-    w, b = _fit_linear(svm, X, y)
+    w, b = _fit_linear(svm, X, y, fast_fit)
     wu = float(w[0])
     # A separator that does not cut across the row (its normal more than 60 degrees off
     # the row) says nothing about the free length along it.
@@ -159,11 +161,11 @@ def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return ((-dual) @ sv)[0], -float(intercept[0])
 
 
-def _fit_linear(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
+def _fit_linear(svm, X: np.ndarray, y: np.ndarray, fast: bool = True) -> tuple[np.ndarray, float]:
     """(w, b) of the linear SVM ``svm`` fitted to (X, y): ``svm.fit``'s answer, fast."""
     global _FAST_OK
     w = None
-    if _libsvm is not None and _FAST_OK is not False:
+    if fast and _libsvm is not None and _FAST_OK is not False:
         try:
             w, b = _libsvm_fit(svm, X, y)
         except (TypeError, ValueError, AttributeError):

@@ -30,7 +30,7 @@ show no change, and the prior would fall back to the bias process's).
 The last segment may itself have been unsure of its alias. Then each of its aliases is a
 hypothesis, with the weight it had: under it the bias was that alias's, and the stalls
 were as judged under it. The next segment's registration sums its evidence over them
-(DetectParams.register_hypotheses), so that a first pass that guessed its alias does not
+(SegmentPriors.hypotheses), so that a first pass that guessed its alias does not
 drag the second pass onto the same wrong one: the two passes' evidence, and the prior on
 both biases, decide together.
 
@@ -38,8 +38,8 @@ Wiring, in the segment processor::
 
     memory = RegistrationMemory()
     ...
-    params = memory.params_for(segment, base_params)
-    result = detect_segment(segment, vehicle, stall_map_utm, params)
+    priors = memory.priors_for(segment, params.registration)
+    result = detect_segment(segment, vehicle, stall_map_utm, params, priors)
     memory.update(segment, result)
 """
 
@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.detect.params import DetectParams, RegistrationHypothesis
+from agent.detect.params import RegistrationHypothesis, RegistrationParams, SegmentPriors
 from agent.geo.track_smoothing import cumulative_integral
 from agent.points import Poses, Segment
 
@@ -175,16 +175,19 @@ class RegistrationMemory:
             self._stalls[s.id] = (float(s.p_occupied), t_seen)
         self._forget(segment.t_end)
 
-    def params_for(self, segment: Segment, params: DetectParams | None = None) -> DetectParams:
-        """``params`` with the registration's priors for ``segment`` filled in."""
-        params = params or DetectParams()
+    def priors_for(
+        self, segment: Segment, params: RegistrationParams | None = None
+    ) -> SegmentPriors:
+        """The registration's priors for ``segment`` (``params``: the registration's, for
+        the bias process)."""
+        params = params or RegistrationParams()
         t0 = segment.t_start
         if self._last is None and not self._stalls:
-            return params
+            return SegmentPriors()
         older = {sid: self._carry(p, ts, t0) for sid, (p, ts) in self._stalls.items()}
         if self._last is None:
             hyp = (RegistrationHypothesis(1.0, None, None, tuple(older.items())),)
-            return dataclasses.replace(params, register_hypotheses=hyp)
+            return SegmentPriors(hypotheses=hyp)
         last = self._last
         kept = [a for a in last.aliases if a[1] >= self.min_alias_weight] or last.aliases[:1]
         sd_last = self.registration_sd_m
@@ -225,17 +228,16 @@ class RegistrationMemory:
         # the most likely one also in the single-prior fields, carried to this segment's
         # start, for whoever reads them
         best = max(hyps, key=lambda h: h.weight)
-        rho = float(np.exp(-max(0.0, t0 - best.prior_t) / params.register_bias_tau_s))
-        sig = params.register_prior_sigma_m
+        rho = float(np.exp(-max(0.0, t0 - best.prior_t) / params.bias_tau_s))
+        sig = params.prior_sigma_m
         sd = float(np.sqrt(sig * sig * (1 - rho * rho) + (rho * best.prior_sigma_m) ** 2))
-        return dataclasses.replace(
-            params,
-            register_hypotheses=tuple(hyps),
-            register_prior_xy=(rho * best.prior_xy[0], rho * best.prior_xy[1]),
-            register_prior_xy_sigma_m=sd,
+        return SegmentPriors(
+            prior_xy=(rho * best.prior_xy[0], rho * best.prior_xy[1]),
+            prior_xy_sigma_m=sd,
+            hypotheses=tuple(hyps),
         )
 
-    def _carried(self, segment: Segment, params: DetectParams, sd_last: float):
+    def _carried(self, segment: Segment, params: RegistrationParams, sd_last: float):
         """The bias at this segment's start from the last one's and the change the
         receiver's velocity measured since, fused with the bias process (a Kalman
         update): b0 = gain * b_last + shift, with its spread, and the time it holds; and
@@ -252,8 +254,8 @@ class RegistrationMemory:
         if got is None:
             return None
         d, path = got
-        rho = float(np.exp(-max(0.0, t0 - last.t) / params.register_bias_tau_s))
-        sig = params.register_prior_sigma_m
+        rho = float(np.exp(-max(0.0, t0 - last.t) / params.bias_tau_s))
+        sig = params.prior_sigma_m
         q = max(sig * sig * (1 - rho * rho), 1e-6)  # the bias process's step
         r = self.dead_reckoning_sd_m**2 + (self.dead_reckoning_sd_per_m * path) ** 2
         # b0 | b_last: prior N(rho b_last, q), measured N(b_last + d, r)

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from agent.detect import kernels
 from agent.detect.grouped import run_positions
 from agent.detect.pathframe import PathFrame
+from agent.detect.stallframe import hidden_behind, rectangle_fronts
 from agent.io.stallmap import StallMapUtm
 from agent.points import Poses
 from agent.vehicle import VehicleConfig
@@ -170,41 +171,6 @@ def _seen_mask_c(xy, px, py, c_p, s_p, vehicle: VehicleConfig) -> np.ndarray:
     return out.astype(bool)
 
 
-def stall_fronts(stalls: StallMapUtm, frame: PathFrame) -> tuple[np.ndarray, ...]:
-    """For each stall: the midpoint of its side that faces the path (n, 2), the unit vector
-    from there into the stall (n, 2), that side's length (n,) and the stall's depth behind
-    it (n,). A perpendicular stall faces the aisle with a short side, a parallel one with
-    a long side: of the four side midpoints, the one nearest the path on the side of the
-    path where the stall's centre lies. (With a large lateral GPS bias the biased path
-    can run over a parallel stall's aisle half; the side is still the centre's.)"""
-    n = len(stalls)
-    mids = np.zeros((n, 2))
-    inward = np.zeros((n, 2))
-    front = np.zeros(n)
-    depth = np.zeros(n)
-    if n == 0:
-        return mids, inward, front, depth
-    _, l_c = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
-    side = np.where(l_c >= 0, 1.0, -1.0)
-    # All stalls at once (one projection of 4 n points, not n of 4: a lot has hundreds of
-    # stalls); per stall the same arithmetic as c + a L / 2, c - a L / 2, c + b W / 2, ...
-    c = stalls.centers_m
-    a = stalls.axis_long
-    b = np.column_stack([-a[:, 1], a[:, 0]])
-    L = stalls.length_m[:, None]
-    W = stalls.width_m[:, None]
-    cand = np.stack([c + a * L / 2, c - a * L / 2, c + b * W / 2, c - b * W / 2], axis=1)
-    _, lft = frame.project(cand[:, :, 0], cand[:, :, 1])
-    k = np.argmin(side[:, None] * lft.reshape(n, 4), axis=1)
-    mids = cand[np.arange(n), k]
-    d = c - mids
-    inward = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
-    short = k < 2  # the front is a short side (W across the aisle), the stall L deep
-    front = np.where(short, stalls.width_m, stalls.length_m).astype(float)
-    depth = np.where(short, stalls.length_m, stalls.width_m).astype(float)
-    return mids, inward, front, depth
-
-
 def observed_stalls(
     stalls: StallMapUtm,
     frame: PathFrame,
@@ -216,7 +182,7 @@ def observed_stalls(
     n = len(stalls)
     if n == 0:
         return np.zeros(0, dtype=bool), {"stalls_in_view": 0, "stalls_hidden": 0}
-    mids, inward, front, depth = stall_fronts(stalls, frame)
+    mids, inward, front, depth = rectangle_fronts(stalls, frame.project)
     along = np.column_stack([-inward[:, 1], inward[:, 0]])
     base = mids + inward * np.minimum(depth_m, 0.5 * depth)[:, None]
     samples = np.concatenate([base + along * (f * front)[:, None] for f in (-0.3, 0.0, 0.3)])
@@ -226,30 +192,6 @@ def observed_stalls(
         "stalls_in_view": int(seen.sum()),
         "stalls_hidden": int((seen & hidden).sum()),
     }
-
-
-def hidden_behind(stalls: StallMapUtm, frame: PathFrame, fronts: np.ndarray) -> np.ndarray:
-    """Stalls with another stall between them and the path (same side, overlapping along
-    the path, its front nearer by more than 2 m): the cars in front hide them."""
-    n = len(stalls)
-    _, l_f = frame.project(fronts[:, 0], fronts[:, 1])
-    _, l_c = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
-    side = np.where(l_c >= 0, 1, -1)
-    dist = side * l_f
-    # every polygon's extent along the path from one projection of all their corners
-    counts = np.array([len(p) for p in stalls.polygons_m], dtype=np.int64)
-    corners = np.concatenate(stalls.polygons_m) if n else np.zeros((0, 2))
-    s_all, _ = frame.project(corners[:, 0], corners[:, 1])
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    lo = np.minimum.reduceat(s_all, starts) if n else np.zeros(0)
-    hi = np.maximum.reduceat(s_all, starts) if n else np.zeros(0)
-    # stall i is hidden by some j: the n x n comparisons of the per-stall loop, at once
-    same = (side[None, :] == side[:, None]) & (dist[None, :] < dist[:, None] - 2.0)
-    overlap = (np.minimum(hi[None, :], hi[:, None]) - np.maximum(lo[None, :], lo[:, None])) > (
-        0.3 * (hi[:, None] - lo[:, None])
-    )
-    hidden = (same & overlap).any(axis=1)
-    return hidden
 
 
 def covered_interval(

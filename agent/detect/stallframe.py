@@ -1,5 +1,7 @@
-"""Each stall as a parked car sits in it: its front (the side that faces the path), the
-direction of a car's axis in it, its width across that axis and its depth along it.
+"""The stalls seen from the path: each stall as a parked car sits in it (its front, the
+side that faces the path; the direction of a car's axis in it; its width across that axis
+and its depth along it), and the stalls in the path frame (their extents along the path,
+their fronts' distance, which lie behind others, how their rows meet the path).
 
 A perpendicular or parallel stall is a rectangle and its bounding rectangle is itself. An
 angled stall is a parallelogram: its sides run along the cars' axes, slanted to the aisle,
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.detect.pathframe import PathFrame
 from agent.io.stallmap import StallMapUtm
 
 # A quadrilateral's front or sides shorter than this are not a stall's (a sliver, a
@@ -51,7 +54,9 @@ def stall_frames(
     and the two next to it run along a car. Any other outline takes its bounding
     rectangle's side nearest the path as the front."""
     n = len(stalls)
-    fa, fb, inward, width, depth = _rectangle_frames(stalls, project)
+    mid, inward, width, depth = rectangle_fronts(stalls, project)
+    half = np.column_stack([-inward[:, 1], inward[:, 0]]) * (width / 2)[:, None]
+    fa, fb = mid - half, mid + half
     quads = np.array([i for i, p in enumerate(stalls.polygons_m) if len(p) == 4], int)
     if quads.size:
         q = np.stack([np.asarray(stalls.polygons_m[i], float) for i in quads])  # (m, 4, 2)
@@ -77,30 +82,128 @@ def stall_frames(
     return StallFrames(fa, fb, mid, inward, width, depth)
 
 
-def _rectangle_frames(stalls: StallMapUtm, project) -> tuple[np.ndarray, ...]:
-    """Front corners, inward axis, width and depth of each stall's bounding rectangle, its
-    side nearest the path taken as the front (on the side of the path where its centre
-    lies)."""
+def rectangle_fronts(stalls: StallMapUtm, project) -> tuple[np.ndarray, ...]:
+    """For each stall: the midpoint of its side that faces the path (n, 2), the unit vector
+    from there into the stall (n, 2), that side's length (n,) and the stall's depth behind
+    it (n,). A perpendicular stall faces the aisle with a short side, a parallel one with
+    a long side: of the four side midpoints, the one nearest the path on the side of the
+    path where the stall's centre lies. (With a large lateral GPS bias the biased path
+    can run over a parallel stall's aisle half; the side is still the centre's.)"""
     n = len(stalls)
+    mids = np.zeros((n, 2))
+    inward = np.zeros((n, 2))
+    front = np.zeros(n)
+    depth = np.zeros(n)
     if n == 0:
-        z2, z = np.zeros((0, 2)), np.zeros(0)
-        return z2, z2.copy(), z2.copy(), z, z.copy()
+        return mids, inward, front, depth
+    _, l_c = project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
+    side = np.where(l_c >= 0, 1.0, -1.0)
+    # All stalls at once (one projection of 4 n points, not n of 4: a lot has hundreds of
+    # stalls); per stall the same arithmetic as c + a L / 2, c - a L / 2, c + b W / 2, ...
     c = stalls.centers_m
     a = stalls.axis_long
     b = np.column_stack([-a[:, 1], a[:, 0]])
-    half_l = (stalls.length_m / 2)[:, None]
-    half_w = (stalls.width_m / 2)[:, None]
-    # the four sides' midpoints: the ends (across the long axis) then the long sides
-    cand = np.stack([c + a * half_l, c - a * half_l, c + b * half_w, c - b * half_w], axis=1)
-    _, l_c = project(c[:, 0], c[:, 1])
-    _, lft = project(cand[:, :, 0].ravel(), cand[:, :, 1].ravel())
-    side = np.where(l_c >= 0, 1.0, -1.0)
+    L = stalls.length_m[:, None]
+    W = stalls.width_m[:, None]
+    cand = np.stack([c + a * L / 2, c - a * L / 2, c + b * W / 2, c - b * W / 2], axis=1)
+    _, lft = project(cand[:, :, 0], cand[:, :, 1])
     k = np.argmin(side[:, None] * lft.reshape(n, 4), axis=1)
-    mid = cand[np.arange(n), k]
-    inward = c - mid
-    inward = inward / np.maximum(np.hypot(inward[:, 0], inward[:, 1]), 1e-9)[:, None]
-    short = k < 2  # the front is an end, W across; the stall is L deep
-    width = np.where(short, stalls.width_m, stalls.length_m).astype(float)
+    mids = cand[np.arange(n), k]
+    d = c - mids
+    inward = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    short = k < 2  # the front is a short side (W across the aisle), the stall L deep
+    front = np.where(short, stalls.width_m, stalls.length_m).astype(float)
     depth = np.where(short, stalls.length_m, stalls.width_m).astype(float)
-    half = np.column_stack([-inward[:, 1], inward[:, 0]]) * (width / 2)[:, None]
-    return mid - half, mid + half, inward, width, depth
+    return mids, inward, front, depth
+
+
+def hidden_behind(stalls: StallMapUtm, frame: PathFrame, fronts: np.ndarray) -> np.ndarray:
+    """Stalls with another stall between them and the path (same side, overlapping along
+    the path, its front nearer by more than 2 m): the cars in front hide them."""
+    n = len(stalls)
+    _, l_f = frame.project(fronts[:, 0], fronts[:, 1])
+    _, l_c = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
+    side = np.where(l_c >= 0, 1, -1)
+    dist = side * l_f
+    # every polygon's extent along the path from one projection of all their corners
+    counts = np.array([len(p) for p in stalls.polygons_m], dtype=np.int64)
+    corners = np.concatenate(stalls.polygons_m) if n else np.zeros((0, 2))
+    s_all, _ = frame.project(corners[:, 0], corners[:, 1])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    lo = np.minimum.reduceat(s_all, starts) if n else np.zeros(0)
+    hi = np.maximum.reduceat(s_all, starts) if n else np.zeros(0)
+    # stall i is hidden by some j: the n x n comparisons of the per-stall loop, at once
+    same = (side[None, :] == side[:, None]) & (dist[None, :] < dist[:, None] - 2.0)
+    overlap = (np.minimum(hi[None, :], hi[:, None]) - np.maximum(lo[None, :], lo[:, None])) > (
+        0.3 * (hi[:, None] - lo[:, None])
+    )
+    hidden = (same & overlap).any(axis=1)
+    return hidden
+
+
+@dataclass
+class StallGeometry:
+    """Stalls in the path frame."""
+
+    side: np.ndarray  # (n,) +1 left, -1 right
+    s0: np.ndarray  # (n,) extent along the path
+    s1: np.ndarray
+    front: np.ndarray  # (n,) |l| of the front line
+    depth: np.ndarray  # (n,) the stall's depth behind its front
+    hidden: np.ndarray | None = None  # (n,) behind another stall, seen from the path
+
+    def hidden_mask(self) -> np.ndarray:
+        return np.zeros(self.side.size, bool) if self.hidden is None else self.hidden
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.s0 + self.s1)
+
+    @property
+    def extent(self) -> np.ndarray:
+        return self.s1 - self.s0
+
+
+def stall_geometry(stalls: StallMapUtm, frame: PathFrame) -> StallGeometry:
+    n = len(stalls)
+    s0 = np.zeros(n)
+    s1 = np.zeros(n)
+    if n:
+        # A stall's extent along the row is its front's (agent.detect.stallframe): an
+        # angled stall's slanted sides reach a pitch or more past it, into its neighbours.
+        sf = stall_frames(stalls, frame.project)
+        ends = np.concatenate([sf.front_a, sf.front_b])
+        s, _ = frame.project(ends[:, 0], ends[:, 1])
+        s0, s1 = np.minimum(s[:n], s[n:]), np.maximum(s[:n], s[n:])
+    mids, _, _, depth = rectangle_fronts(stalls, frame.project)
+    _, lf = frame.project(mids[:, 0], mids[:, 1])
+    _, lc = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
+    side = np.where(lc >= 0, 1, -1)
+    hidden = hidden_behind(stalls, frame, mids)
+    # signed: a front the biased path has crossed is a little negative
+    return StallGeometry(side, s0, s1, side * lf, depth, hidden)
+
+
+def row_angle_deg(stalls: StallMapUtm, geo: StallGeometry, frame: PathFrame) -> np.ndarray:
+    """The angle (degrees, 0..90) between each stall's row and the path where the path
+    passes it. The row's direction is the line to the nearest neighbouring stall of the
+    same side (a row is a line of stalls, whatever their kind or angle), or for a stall
+    alone the side it shows the path."""
+    n = len(stalls)
+    if n == 0:
+        return np.zeros(0)
+    c = stalls.centers_m
+    _, inward, front, _ = rectangle_fronts(stalls, frame.project)
+    row = np.column_stack([-inward[:, 1], inward[:, 0]])  # along the front
+    d = c[None, :, :] - c[:, None, :]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    same = geo.side[None, :] == geo.side[:, None]
+    dist = np.where(same & (dist > 1e-6), dist, np.inf)
+    j = np.argmin(dist, axis=1)
+    near = dist[np.arange(n), j] <= 1.5 * np.maximum(front, 1.0)
+    dn = d[np.arange(n), j]
+    dn = dn / np.maximum(np.hypot(dn[:, 0], dn[:, 1]), 1e-9)[:, None]
+    row = np.where(near[:, None], dn, row)
+    tang = frame.tangent_at(geo.center)
+    cosang = np.abs(np.sum(row * tang, axis=1))
+    return np.degrees(np.arccos(np.clip(cosang, 0.0, 1.0)))

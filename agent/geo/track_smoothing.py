@@ -15,7 +15,7 @@ So, as a GNSS/odometry filter does, the relative geometry comes from the velocit
 absolute place from the fixes: the track is the velocity integrated (speed along the pose
 heading), plus the fixes' offset from it averaged over a window of ``window_s``. What the
 window keeps is the slowest part of the bias, which the map registration takes out
-(agent.detect.matching); what it removes is the noise and the bias's wander, however fast.
+(agent.detect.registration); what it removes is the noise and the bias's wander, however fast.
 The Doppler velocity carries no bias, so the integrated track is rigid over a pass: the
 longer the window the better, up to where the integration's own drift (a course a few
 tenths of a degree off) adds up; a pass is shorter than the window, and the offset is

@@ -122,4 +122,5 @@ def sweep_cost(trips: list[StudyTrip], setting: str, grid: tuple[float, ...]) ->
 
 
 def default_bandwidth(params, setting: str) -> float:
-    return params.bandwidth_parallel_m if setting == ON_STREET else params.bandwidth_perpendicular_m
+    cp = params.clustering
+    return cp.bandwidth_parallel_m if setting == ON_STREET else cp.bandwidth_perpendicular_m

@@ -309,13 +309,15 @@ def _params_section(R) -> str:
     base = R.base_params
     tuned = R.tuned_params.get("ours", base)
     lines = [
-        f"- base detector: bandwidth {base.bandwidth_perpendicular_m:g} m perpendicular, "
-        f"{base.bandwidth_parallel_m:g} m parallel (agent.detect.params.DetectParams defaults)",
+        f"- base detector: bandwidth {base.clustering.bandwidth_perpendicular_m:g} m "
+        f"perpendicular, {base.clustering.bandwidth_parallel_m:g} m parallel "
+        "(agent.detect.params.ClusterParams defaults)",
         f"- tested with the bandwidths chosen on the training trips: "
-        f"{tuned.bandwidth_perpendicular_m:g} m perpendicular, "
-        f"{tuned.bandwidth_parallel_m:g} m parallel (ours); "
-        f"{R.tuned_params.get('paper', base).bandwidth_perpendicular_m:g} m / "
-        f"{R.tuned_params.get('paper', base).bandwidth_parallel_m:g} m (paper's method)",
+        f"{tuned.clustering.bandwidth_perpendicular_m:g} m perpendicular, "
+        f"{tuned.clustering.bandwidth_parallel_m:g} m parallel (ours); "
+        f"{R.tuned_params.get('paper', base).clustering.bandwidth_perpendicular_m:g} m / "
+        f"{R.tuned_params.get('paper', base).clustering.bandwidth_parallel_m:g} m "
+        "(paper's method)",
         "- step one: positions in the true frame (the simulator's GPS error taken out of every "
         "point; for a recorded trip, the detector's registration against the map); a cluster "
         "is on a car when the one-to-one pairing along the row puts it within half a stall "

@@ -101,17 +101,21 @@ def rerun(
 def without_void_split(params):
     """The paper's step one: plain mean-shift clusters (this detector's split of a
     cluster where its row has an empty stretch switched off)."""
-    return dataclasses.replace(params, min_void_m=1e9)
+    return dataclasses.replace(
+        params, clustering=dataclasses.replace(params.clustering, min_void_m=1e9)
+    )
 
 
 def with_bandwidth(params, setting: str, bandwidth_m: float):
     from agent.study.data import ON_STREET
 
     if setting == ON_STREET:
-        return dataclasses.replace(params, bandwidth_parallel_m=bandwidth_m)
-    return dataclasses.replace(
-        params, bandwidth_perpendicular_m=bandwidth_m, bandwidth_angled_m=bandwidth_m
-    )
+        cp = dataclasses.replace(params.clustering, bandwidth_parallel_m=bandwidth_m)
+    else:
+        cp = dataclasses.replace(
+            params.clustering, bandwidth_perpendicular_m=bandwidth_m, bandwidth_angled_m=bandwidth_m
+        )
+    return dataclasses.replace(params, clustering=cp)
 
 
 def one_step_judgement(trip: StudyTrip, rec: SegmentRecord, res: SegmentResult) -> SegmentResult:

@@ -262,7 +262,7 @@ def rows_of_segment(trip, rec, params) -> list[RowData]:
     import dataclasses
 
     from agent.detect import clustering
-    from agent.detect.filters import filter_points
+    from agent.detect.filters import point_filters, row_filter
     from agent.detect.pathframe import PathFrame
 
     seg, res = rec.segment, rec.result
@@ -280,7 +280,15 @@ def rows_of_segment(trip, rec, params) -> list[RowData]:
     for side in (1, -1):
         ks = [smap.kinds[i] for i in obs_idx if np.sign(lc[i]) == side]
         side_kind[side] = max(sorted(set(ks)), key=ks.count) if ks else params.default_kind
-    filt = filter_points(pts, s, left, poses, smap, side_kind, params)
+    filt = row_filter(
+        point_filters(pts, left, poses, params.filters),
+        pts,
+        s,
+        left,
+        smap,
+        side_kind,
+        params.filters,
+    )
     active = {int(i) for i in np.unique(pts.sensor)}
     veh = dataclasses.replace(
         trip.vehicle, sensors=tuple(x for x in trip.vehicle.sensors if x.id in active)
@@ -314,11 +322,11 @@ def rows_of_segment(trip, rec, params) -> list[RowData]:
         )
         sel = np.flatnonzero(filt.keep & (side_pt == side))
         face = float(np.percentile(np.abs(left[sel]), 10)) if sel.size else 3.0
-        face_len = 0.7 * params.pitch(kind)
+        face_len = params.clustering.face_fraction * params.margins.pitch(kind)
         expected = clustering.expected_points_per_car(
             pts, poses, veh, side, face_m=face_len, distance_m=face
         )
-        ok = clustering.persistent(xy[sel], expected, face_len, params)
+        ok = clustering.persistent(xy[sel], expected, face_len, params.clustering)
         sel = sel[ok]
         cs = np.flatnonzero(car_obs & (np.sign(car_l) == side))
         poly = np.zeros((cs.size, 4, 2))
@@ -332,7 +340,7 @@ def rows_of_segment(trip, rec, params) -> list[RowData]:
                 side=side,
                 kind=kind,
                 pitch_m=pitch,
-                bandwidth_m=params.bandwidth(kind),
+                bandwidth_m=params.clustering.bandwidth(kind),
                 z=np.column_stack([s_t[sel], l_t[sel]]),
                 car_s=car_s[cs],
                 car_poly=poly,
@@ -371,14 +379,15 @@ def _run_methods(row: RowData, params, methods: tuple[str, ...]) -> dict[str, fl
             lab, row.selection[m] = cluster_kmeans_bic(z, k_max)
         elif m == "ours":
             if z.shape[0]:
-                face_len = 0.7 * params.pitch(row.kind)
+                cp = params.clustering
+                face_len = cp.face_fraction * params.margins.pitch(row.kind)
                 lab, _, _, _ = clustering.cluster_side(
                     z,
                     row.bandwidth_m,
-                    clustering.min_cluster_points(row.expected_per_car, params),
+                    clustering.min_cluster_points(row.expected_per_car, cp),
                     z[:, 0],
-                    params.min_cluster_extent_m,
-                    clustering.void_length(row.expected_per_car, face_len, params),
+                    cp.min_cluster_extent_m,
+                    clustering.void_length(row.expected_per_car, face_len, cp),
                 )
                 lab = _relabel(np.asarray(lab))
             else:

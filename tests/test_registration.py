@@ -1,15 +1,15 @@
-"""agent.detect.matching: registering a biased GPS to the map, and judging stalls."""
+"""agent.detect.registration: registering a biased GPS to the map; and the gaps' judgement
+(agent.detect.judgement.gap_log_odds)."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 import pytest
 
-from agent.detect import matching
+from agent.detect import judgement, registration, stallframe
+from agent.detect.judgement import GapParams
 from agent.detect.occupancy import detect_segment
-from agent.detect.params import DetectParams
+from agent.detect.params import DetectParams, RegistrationParams, SegmentPriors
 from agent.detect.pathframe import PathFrame
 from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 from agent.points import Poses
@@ -64,7 +64,9 @@ def test_without_registration_half_a_pitch_of_bias_is_wrong():
     rows = [Row(1, "perpendicular", 10.0, len(occ), 2.5, occ, "A")]
     seg = synth_segment(rows, 0.0, 50.0, seed=10, gps_bias_xy=(1.3, 0.0))
     m, truth = stall_map(rows)
-    off = detect_segment(seg, VEHICLE, m, DetectParams(register=False))
+    off = detect_segment(
+        seg, VEHICLE, m, DetectParams(registration=RegistrationParams(enabled=False))
+    )
     on = detect_segment(seg, VEHICLE, m, DetectParams())
     assert wrong(off, truth) >= 2
     assert wrong(on, truth) == 0
@@ -81,16 +83,14 @@ def test_beyond_half_a_pitch_the_prior_decides():
     rows = [Row(1, "perpendicular", 10.0, len(occ), 2.5, occ, "A")]
     seg = synth_segment(rows, 0.0, 45.0, seed=11, gps_bias_xy=(2.2, 0.0))
     m, truth = stall_map(rows)
-    inside = DetectParams(register_row_end_m=-2.0)
+    inside = DetectParams(registration=RegistrationParams(row_end_m=-2.0))
     alone = detect_segment(seg, VEHICLE, m, inside)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - (2.2 - 2.6)) < 0.3
     assert wrong(alone, truth) >= 2
     ends = detect_segment(seg, VEHICLE, m, DetectParams())
     assert abs(ends.diagnostics["registration"]["shift_along_m"] - 2.2) < 0.3
     assert wrong(ends, truth) == 0
-    told = detect_segment(
-        seg, VEHICLE, m, dataclasses.replace(inside, register_prior_xy=(1.9, 0.1))
-    )
+    told = detect_segment(seg, VEHICLE, m, inside, SegmentPriors(prior_xy=(1.9, 0.1)))
     reg = told.diagnostics["registration"]
     assert abs(reg["shift_along_m"] - 2.2) < 0.3
     assert abs(reg["bias_xy_m"][0] - 2.2) < 0.3  # for the next segment's prior
@@ -99,7 +99,7 @@ def test_beyond_half_a_pitch_the_prior_decides():
 
 def test_register_along_directly():
     # points from cars in stalls 0, 1, 3 of a 2.6 m row, the map 0.9 m behind them
-    geo = matching.StallGeometry(
+    geo = stallframe.StallGeometry(
         side=np.ones(6, int),
         s0=np.arange(6) * 2.6,
         s1=np.arange(6) * 2.6 + 2.6,
@@ -109,18 +109,18 @@ def test_register_along_directly():
     rng = np.random.default_rng(0)
     cars = [0, 1, 3, 5]
     pts = np.concatenate([i * 2.6 + 1.3 + rng.uniform(-0.9, 0.9, 80) for i in cars]) + 0.9
-    shift, info = matching.register_along(
-        pts, np.ones(pts.size, int), geo, np.ones(6, bool), DetectParams()
+    shift, info = registration.register_along(
+        pts, np.ones(pts.size, int), geo, np.ones(6, bool), RegistrationParams()
     )
     assert abs(shift - 0.9) < 0.15 and info["confidence"] > 0.5
-    off, _ = matching.register_along(
-        pts, np.ones(pts.size, int), geo, np.ones(6, bool), DetectParams(register=False)
+    off, _ = registration.register_along(
+        pts, np.ones(pts.size, int), geo, np.ones(6, bool), RegistrationParams(enabled=False)
     )
     assert off == 0.0
 
 
 def test_judge_is_smooth_in_the_evidence():
-    geo = matching.StallGeometry(
+    geo = stallframe.StallGeometry(
         side=np.ones(3, int),
         s0=np.array([0.0, 2.6, 5.2]),
         s1=np.array([2.6, 5.2, 7.8]),
@@ -132,24 +132,26 @@ def test_judge_is_smooth_in_the_evidence():
     s = np.concatenate([rng.uniform(0.4, 2.2, 60), rng.normal(6.5, 0.05, 30)])
     lft = np.concatenate([rng.uniform(2.8, 3.2, 60), np.full(30, 2.7)])
     gaps = {1: [(2.2, 6.4)]}
-    p, ev = matching.judge(geo, np.arange(3), 0.0, 0.0, gaps, s, lft, {1: 50.0}, DetectParams())
+    z, ev = judgement.gap_log_odds(geo, np.arange(3), 0.0, gaps, s, lft, {1: 50.0}, GapParams())
+    p = 1 / (1 + np.exp(-z))
     assert p[0] > 0.95  # a car
     assert p[1] < 0.05  # free: in the gap, no returns
     assert p[0] > p[2] > p[1]  # half in the gap, a spot of returns: in between
     assert ev["free_fraction"].min() >= 0.0 and ev["free_fraction"].max() <= 1.0
     assert ev["support"][2] < ev["support"][0]
     # a stronger gap weight sharpens, not flips, the judgement
-    sharp = dataclasses.replace(DetectParams(), gap_weight=16.0)
-    p2, _ = matching.judge(geo, np.arange(3), 0.0, 0.0, gaps, s, lft, {1: 50.0}, sharp)
+    sharp = GapParams(gap_weight=16.0)
+    z2, _ = judgement.gap_log_odds(geo, np.arange(3), 0.0, gaps, s, lft, {1: 50.0}, sharp)
+    p2 = 1 / (1 + np.exp(-z2))
     assert p2[1] < p[1] and p2[0] >= 0.95
 
 
 def test_covered_fraction_and_union():
-    u = matching._union([(3.0, 4.0), (0.0, 1.0), (0.5, 2.0)])
+    u = judgement.union([(3.0, 4.0), (0.0, 1.0), (0.5, 2.0)])
     assert u == [(0.0, 2.0), (3.0, 4.0)]
-    assert matching.covered_fraction(1.0, 3.0, u) == pytest.approx(0.5)
-    assert matching.covered_fraction(5.0, 6.0, u) == 0.0
-    assert matching.covered_fraction(0.0, 4.0, u) == pytest.approx(0.75)
+    assert judgement.covered_fraction(1.0, 3.0, u) == pytest.approx(0.5)
+    assert judgement.covered_fraction(5.0, 6.0, u) == 0.0
+    assert judgement.covered_fraction(0.0, 4.0, u) == pytest.approx(0.75)
 
 
 ALIAS_ROW = [True, True, True, False, True, True, False, True, True, True, False, False, True, True]
@@ -169,12 +171,12 @@ def test_the_stalls_seen_before_pin_the_pitch_alias():
     prior alone pick 2.2 - 2.6 m (the row's ends left out: the stretch compared stops
     inside the row)."""
     seg, m, truth = _alias_case(2.2)
-    inside = DetectParams(register_row_end_m=-2.0)
+    inside = DetectParams(registration=RegistrationParams(row_end_m=-2.0))
     alone = detect_segment(seg, VEHICLE, m, inside)
     assert abs(alone.diagnostics["registration"]["shift_along_m"] - (2.2 - 2.6)) < 0.3
     assert wrong(alone, truth) >= 3
     seen = tuple((sid, 0.9 if occ else 0.1) for sid, occ in truth.items())
-    told = detect_segment(seg, VEHICLE, m, dataclasses.replace(inside, register_stall_prior=seen))
+    told = detect_segment(seg, VEHICLE, m, inside, SegmentPriors(stall_prior=seen))
     reg = told.diagnostics["registration"]
     assert abs(reg["shift_along_m"] - 2.2) < 0.3
     assert reg["confidence"] > 0.95 and reg["aliases"][0][0] == 0.0
@@ -187,7 +189,9 @@ def test_an_unsure_alias_makes_an_unsure_judgement():
     judgement stays sure; where a free stall meets an occupied one it falls towards 0.5."""
     seg, m, truth = _alias_case(1.3)
     # the row's ends left out (they would tell the aliases apart)
-    res = detect_segment(seg, VEHICLE, m, DetectParams(register_row_end_m=-2.0))
+    res = detect_segment(
+        seg, VEHICLE, m, DetectParams(registration=RegistrationParams(row_end_m=-2.0))
+    )
     reg = res.diagnostics["registration"]
     w = sorted((a[1] for a in reg["aliases"]), reverse=True)
     assert abs(sum(w) - 1.0) < 0.01 and w[0] < 0.8 and w[1] > 0.2
@@ -210,7 +214,7 @@ def test_a_standing_probe_does_not_outweigh_the_row():
     """A probe waiting at a stop sign reports the same pole thousands of times; with the
     points weighted by the probe's speed they count as what they are, a few cycles."""
     rows = [Row(1, "perpendicular", 10.0, 12, 2.5, [True, False, True] * 4, "A")]
-    geo = matching.StallGeometry(
+    geo = stallframe.StallGeometry(
         side=np.ones(12, int),
         s0=10.0 + np.arange(12) * 2.6,
         s1=10.0 + np.arange(12) * 2.6 + 2.6,
@@ -233,11 +237,15 @@ def test_a_standing_probe_does_not_outweigh_the_row():
     # follow its own points more, the pole's included)
     # and each window's shift as free to wander as a raw GPS track's bias (a rigid track's
     # chain holds the windows together, which hides the pole's tug)
-    p = DetectParams(register_prior_sigma_m=1.0, track_window_s=0.0)
-    _, kv, _ = matching.register_along_path(pts, side, geo, use, s_path, t, p, pt_w=w)
+    p = RegistrationParams(prior_sigma_m=1.0)
+    _, kv, _ = registration.register_along_path(
+        pts, side, geo, use, s_path, t, p, pt_w=w, rigid_track=False
+    )
     # still worth 30 points at a stall's edge: it tugs its window a little
     assert np.all(np.abs(kv - bias) < 0.5)
-    _, kv_raw, _ = matching.register_along_path(pts, side, geo, use, s_path, t, p)
+    _, kv_raw, _ = registration.register_along_path(
+        pts, side, geo, use, s_path, t, p, rigid_track=False
+    )
     assert np.max(np.abs(kv_raw - bias)) > 1.5  # unweighted, it drags the row a pitch over
 
 
@@ -263,10 +271,10 @@ def test_row_angle():
     t = np.arange(0, 10, 0.1)
     along = Poses(t, t * 2.0, np.zeros_like(t), np.zeros_like(t), np.full_like(t, 2.0))
     fr = PathFrame.from_poses(along)
-    assert np.all(matching.row_angle_deg(m, matching.stall_geometry(m, fr), fr) < 5.0)
+    assert np.all(stallframe.row_angle_deg(m, stallframe.stall_geometry(m, fr), fr) < 5.0)
     across = Poses(t, np.full_like(t, 6.0), t * 2.0 - 12.0, np.full_like(t, np.pi / 2), t * 0 + 2)
     fr = PathFrame.from_poses(across)
-    assert np.all(matching.row_angle_deg(m, matching.stall_geometry(m, fr), fr) > 80.0)
+    assert np.all(stallframe.row_angle_deg(m, stallframe.stall_geometry(m, fr), fr) > 80.0)
 
 
 @pytest.mark.parametrize("bias, seed", [(1.5, 3), (-1.5, 4)])
@@ -282,7 +290,9 @@ def test_the_rows_ends_tell_the_pitch_aliases_apart(bias, seed):
     res = detect_segment(seg, VEHICLE, m, DetectParams())
     assert abs(res.diagnostics["registration"]["shift_along_m"] - bias) < 0.3
     assert wrong(res, truth) == 0
-    cut = detect_segment(seg, VEHICLE, m, DetectParams(register_row_end_m=-2.0))
+    cut = detect_segment(
+        seg, VEHICLE, m, DetectParams(registration=RegistrationParams(row_end_m=-2.0))
+    )
     other = bias - np.sign(bias) * 2.6  # the nearer alias
     assert abs(cut.diagnostics["registration"]["shift_along_m"] - other) < 0.3
     assert wrong(cut, truth) >= 3
@@ -292,7 +302,8 @@ def test_coarse_lateral_profile_finds_a_row_that_crossed_the_path():
     # A parallel row whose front the map puts 2 m right of the path; the GPS track runs 3 m
     # right of the truth, so the cars' flanks come out 1 m LEFT of the path; deeper returns
     # (the cars' ends, the kerb) lie beyond the flanks as the probe really saw them.
-    from agent.detect.matching import StallGeometry, coarse_lateral_profile
+    from agent.detect.registration import coarse_lateral_profile
+    from agent.detect.stallframe import StallGeometry
 
     n = 12
     s0 = np.arange(n) * 6.5

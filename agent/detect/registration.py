@@ -1,5 +1,4 @@
-"""Step f: register the map to the detections, and judge each observed stall against the
-clusters and the free gaps.
+"""Registration: the map moved onto the detections, the GPS bias taken out.
 
 Everything happens in the path frame (s along the path, l to its left), one side at a
 time: a stall is an interval [s0, s1] of its row, its front (the side facing the aisle)
@@ -19,9 +18,9 @@ process (register_along_path).
 A row of equal stalls makes that comb periodic: a shift by one pitch explains the row's
 inside as well. Only where the tiling stops does one pass tell the aliases apart: under
 the wrong one the row's end car stands a pitch past the row, where a car is less likely
-than in a stall (DetectParams.register_p_row_end), so the points compared reach a few
-metres past the row's ends (register_row_end_m), without what stands deep on the island
-there (register_max_depth_m: a lamp post, a hedge). So each alias's evidence is weighed
+than in a stall (RegistrationParams.p_row_end), so the points compared reach a few
+metres past the row's ends (row_end_m), without what stands deep on the island there
+(max_depth_m: a lamp post, a hedge). So each alias's evidence is weighed
 with the row's ends, with the prior on the bias (small, so a bias past half a pitch leans
 to the nearer alias) and, from an earlier pass, with the bias it left and the stalls it
 saw (cars stay put for minutes; agent.detect.memory). The
@@ -30,19 +29,6 @@ unsure registration gives an unsure p_occupied where the aliases disagree. Point
 tempered to a few effective observations per stall (thousands of returns from the same
 cars are not independent), more so for the choice between aliases. The lateral offset of
 the row comes from the nearest face of the points against the stalls' fronts.
-
-Judgement. With the shift applied, a stall's evidence is
-- the fraction of its extent along the row that lies in a free gap (the SVM margins
-  between clusters, and the free stretches before the first and after the last cluster
-  that the sensors swept), and
-- the support: clustered points inside its footprint (the middle of its extent,
-  support_core_fraction of it, from 1.5 m in front of its front line to its back) against
-  what a car would give, times how far they spread across that middle (at least half of
-  its 25 cm bins for full support):
-  a car's face fills its stall's width, a bollard in front of an empty stall does not.
-``p_occupied = logistic(gap_weight * (gap_threshold - free) + support_weight * (support -
-0.5))``: a stall that a gap covers and no cluster touches is free, one inside a cluster is
-occupied, and a stall half in a gap is decided by the points it holds.
 """
 
 from __future__ import annotations
@@ -53,97 +39,39 @@ import numpy as np
 from scipy.special import logsumexp
 
 from agent.detect.grouped import run_positions
-from agent.detect.observed import hidden_behind, stall_fronts
-from agent.detect.params import DetectParams
-from agent.detect.pathframe import PathFrame
-from agent.detect.stallframe import stall_frames
-from agent.io.stallmap import StallMapUtm
-
-_BIN_M = 0.05
-_SOFT_M = 0.3  # spread of a point along the row in the registration's counts
-_P_OCC = 0.6  # prior share of occupied stalls (only its log enters: a weak term)
-_SPILL = 0.1  # point density over an empty stall, relative to an occupied one
-# Effective independent points one stall's returns are worth: for placing the stalls
-# within a pitch (every stall's edges speak, many cars over a pass), and for telling one
-# pitch alias from another (only the rows' ends and irregularities speak, where the model
-# is least sure: clutter at a row's end, a car parked beyond it), which is tempered more.
-_N_EFF_STALL = 4.0
-_N_EFF_ALIAS = 2.0
-_END_INSIDE_M = 2.0  # see _row_model: how far inside a row without aliases the stretch stops
-_INSET_M = 0.3  # a bumper or flank sits about this far inside the stall's front line
-_COVER_BIN_M = 0.25  # bins across a stall in which a car's returns should spread
+from agent.detect.params import RegistrationParams
+from agent.detect.stallframe import StallGeometry
 
 
-@dataclass
-class StallGeometry:
-    """Stalls in the path frame."""
-
-    side: np.ndarray  # (n,) +1 left, -1 right
-    s0: np.ndarray  # (n,) extent along the path
-    s1: np.ndarray
-    front: np.ndarray  # (n,) |l| of the front line
-    depth: np.ndarray  # (n,) the stall's depth behind its front
-    hidden: np.ndarray | None = None  # (n,) behind another stall, seen from the path
-
-    def hidden_mask(self) -> np.ndarray:
-        return np.zeros(self.side.size, bool) if self.hidden is None else self.hidden
-
-    @property
-    def center(self) -> np.ndarray:
-        return 0.5 * (self.s0 + self.s1)
-
-    @property
-    def extent(self) -> np.ndarray:
-        return self.s1 - self.s0
-
-
-def stall_geometry(stalls: StallMapUtm, frame: PathFrame) -> StallGeometry:
-    n = len(stalls)
-    s0 = np.zeros(n)
-    s1 = np.zeros(n)
-    if n:
-        # A stall's extent along the row is its front's (agent.detect.stallframe): an
-        # angled stall's slanted sides reach a pitch or more past it, into its neighbours.
-        sf = stall_frames(stalls, frame.project)
-        ends = np.concatenate([sf.front_a, sf.front_b])
-        s, _ = frame.project(ends[:, 0], ends[:, 1])
-        s0, s1 = np.minimum(s[:n], s[n:]), np.maximum(s[:n], s[n:])
-    mids, _, _, depth = stall_fronts(stalls, frame)
-    _, lf = frame.project(mids[:, 0], mids[:, 1])
-    _, lc = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
-    side = np.where(lc >= 0, 1, -1)
-    hidden = hidden_behind(stalls, frame, mids)
-    # signed: a front the biased path has crossed is a little negative
-    return StallGeometry(side, s0, s1, side * lf, depth, hidden)
-
-
-def _shift_grid(params: DetectParams) -> np.ndarray:
-    k = int(round(params.register_max_shift_m / params.register_step_m))
-    return np.arange(-k, k + 1) * params.register_step_m
+def _shift_grid(params: RegistrationParams) -> np.ndarray:
+    k = int(round(params.max_shift_m / params.step_m))
+    return np.arange(-k, k + 1) * params.step_m
 
 
 class _Counts:
     """The (weighted) number of a side's points below s, smoothed: a point is spread over a
-    Gaussian of ``_SOFT_M`` (radar noise and the reference point's wander), so that
-    counts in a stall change smoothly as the stall slides past points instead of jumping
-    - the likelihood over shifts is then smooth, and its noise does not pick the shift."""
+    Gaussian of ``soft_m`` (radar noise and the reference point's wander), so that counts
+    in a stall change smoothly as the stall slides past points instead of jumping - the
+    likelihood over shifts is then smooth, and its noise does not pick the shift."""
 
-    def __init__(self, ps: np.ndarray, w: np.ndarray | None = None):
+    def __init__(self, ps: np.ndarray, w: np.ndarray | None, bin_m: float, soft_m: float):
         self.ps = ps
+        self.bin_m = bin_m
         if ps.size == 0:
             self.lo, self.c = 0.0, np.zeros(2)
             return
-        pad = 4 * _SOFT_M + 1.0
+        pad = 4 * soft_m + 1.0
         self.lo = float(ps.min()) - pad
-        n = int(np.ceil((float(ps.max()) + pad - self.lo) / _BIN_M)) + 1
-        idx = ((ps - self.lo) / _BIN_M).astype(int)
+        n = int(np.ceil((float(ps.max()) + pad - self.lo) / bin_m)) + 1
+        idx = ((ps - self.lo) / bin_m).astype(int)
         h = np.bincount(idx, weights=w, minlength=n)[:n].astype(float)
-        k = np.arange(-int(4 * _SOFT_M / _BIN_M), int(4 * _SOFT_M / _BIN_M) + 1) * _BIN_M
-        g = np.exp(-0.5 * (k / _SOFT_M) ** 2)
+        half = int(4 * soft_m / bin_m)
+        k = np.arange(-half, half + 1) * bin_m
+        g = np.exp(-0.5 * (k / soft_m) ** 2)
         self.c = np.concatenate([[0.0], np.cumsum(np.convolve(h, g / g.sum(), mode="same"))])
 
     def below(self, s: np.ndarray) -> np.ndarray:
-        i = (np.asarray(s, float) - self.lo) / _BIN_M
+        i = (np.asarray(s, float) - self.lo) / self.bin_m
         return np.interp(i, np.arange(self.c.size), self.c)
 
 
@@ -174,6 +102,7 @@ class _Row:
     lam_on: float = 1.0
     temper: float = 1.0
     pitch: float = 2.6
+    spill: float = 0.1  # the density over a free box, relative to an occupied one
 
 
 def _row_model(
@@ -183,7 +112,7 @@ def _row_model(
     pt_s: np.ndarray,
     pt_w: np.ndarray,
     shifts: np.ndarray,
-    params: DetectParams,
+    params: RegistrationParams,
     p_prior: np.ndarray | None,
     cover: tuple[float, float] | None = None,
 ) -> _Row | None:
@@ -192,7 +121,7 @@ def _row_model(
     ``p_prior`` from an earlier pass where there is one, else the share of occupied
     stalls; and, where the map has no stall (beyond the row's ends, a driveway, a hydrant
     zone, an island), boxes of the neighbouring stalls' pitch with the prior
-    ``register_p_unmapped`` (see DetectParams): no shift can then explain a car away by
+    ``p_unmapped`` (see RegistrationParams): no shift can then explain a car away by
     leaving it between boxes, where only clutter would be. The boxes tile the row end to
     end (a painted line's width between two stalls goes half to each), so that every
     point is in exactly one box whatever the shift."""
@@ -206,9 +135,9 @@ def _row_model(
     # island's and a corner's clutter: the stretch stops inside the row, as far as the
     # bias may move where the row ends among the points.
     pitch_used = float(np.median(geo.extent[used]))
-    end_m = params.register_row_end_m
-    if pitch_used > params.register_max_shift_m:
-        end_m = -_END_INSIDE_M
+    end_m = params.row_end_m
+    if pitch_used > params.max_shift_m:
+        end_m = -params.end_inside_m
     lo = float(geo.s0[used].min()) - end_m
     hi = float(geo.s1[used].max()) + end_m
     if cover is not None:
@@ -220,7 +149,7 @@ def _row_model(
     reach = float(np.abs(shifts).max()) + 1.0
     s0, s1 = geo.s0[st].copy(), geo.s1[st].copy()
     ext = np.maximum(s1 - s0, 0.5)
-    p = np.full(st.size, _P_OCC)
+    p = np.full(st.size, params.p_occupied)
     if p_prior is not None:
         pp = p_prior[st]
         p = np.where(np.isfinite(pp), pp, p)
@@ -232,8 +161,8 @@ def _row_model(
     s1[:-1] = np.where(small, mid, s1[:-1])
     s0[1:] = np.where(small, mid, s0[1:])
     b0, b1, bp, br = [s0], [s1], [p], [st]
-    # past the row's ends, and in the gaps between its stalls (see DetectParams)
-    pe, pu = params.register_p_row_end, params.register_p_unmapped
+    # past the row's ends, and in the gaps between its stalls (see RegistrationParams)
+    pe, pu = params.p_row_end, params.p_unmapped
     edges = [(lo - reach - ext[0], s0[0], ext[0], pe)]
     edges += [(s1[i], s0[i + 1], 0.5 * (ext[i] + ext[i + 1]), pu) for i in np.flatnonzero(~small)]
     edges.append((s1[-1], hi + reach + ext[-1], ext[-1], pe))
@@ -250,7 +179,17 @@ def _row_model(
     mine = (pt_s >= lo) & (pt_s <= hi)
     order = np.argsort(pt_s[mine])
     ps = pt_s[mine][order]
-    row = _Row(s0, s1, np.log(p), np.log1p(-p), real, lo, hi, ps, _Counts(ps, pt_w[mine][order]))
+    row = _Row(
+        s0,
+        s1,
+        np.log(p),
+        np.log1p(-p),
+        real,
+        lo,
+        hi,
+        ps,
+        _Counts(ps, pt_w[mine][order], params.bin_m, params.soft_m),
+    )
     # Point density (per metre of row) over an occupied stall, from the data: the fuller
     # of the stall-aligned boxes, whatever the shift.
     box_lo = geo.s0[used][None, :] + shifts[:, None]
@@ -259,9 +198,10 @@ def _row_model(
     dens = (n / np.maximum(box_hi - box_lo, 1e-9)).max(axis=0)
     row.lam_on = max(0.8 * float(np.percentile(dens, 75)), 1e-3)
     row.pitch = float(np.median(geo.extent[used]))
+    row.spill = params.spill
     # The returns of one car are far from independent (the same face, cycle after cycle),
     # so a stall's points are tempered to a few effective observations.
-    row.temper = _N_EFF_STALL / max(row.lam_on * row.pitch, _N_EFF_STALL)
+    row.temper = params.n_eff_stall / max(row.lam_on * row.pitch, params.n_eff_stall)
     return row
 
 
@@ -285,7 +225,7 @@ def _row_loglik(row: _Row, shifts: np.ndarray, temper_scale: float = 1.0) -> tup
     length = hi - lo
     n = row.counts.below(hi) - row.counts.below(lo)
     lam_on = row.lam_on
-    lam_off = _SPILL * lam_on
+    lam_off = row.spill * lam_on
     T = row.temper * temper_scale
     on = row.log_p[None, :] + T * (n * np.log(lam_on) - lam_on * length)
     off = row.log_q[None, :] + T * (n * np.log(lam_off) - lam_off * length)
@@ -342,13 +282,13 @@ def register_along(
     pt_side: np.ndarray,
     geo: StallGeometry,
     use: np.ndarray,
-    params: DetectParams,
+    params: RegistrationParams,
     pt_w: np.ndarray | None = None,
 ) -> tuple[float, dict]:
     """One shift (m, along the path) to add to the stalls' s so that they match the
     points, and diagnostics. ``use``: the stalls near the stretch the pass covered."""
     info = {"shift_along_m": 0.0, "confidence": 0.0, "points_used": 0}
-    if not params.register or not use.any() or pt_s.size == 0:
+    if not params.enabled or not use.any() or pt_s.size == 0:
         return 0.0, info
     shifts = _shift_grid(params)
     rows = _rows(pt_s, pt_side, _weights(pt_w, pt_s.size), geo, use, shifts, params, None)
@@ -358,7 +298,7 @@ def register_along(
     ll = ll[0]
     if used == 0:
         return 0.0, info
-    post = ll - 0.5 * (shifts / params.register_prior_sigma_m) ** 2
+    post = ll - 0.5 * (shifts / params.prior_sigma_m) ** 2
     best = int(np.argmax(post))
     w = np.exp(post - post[best])
     w /= w.sum()
@@ -422,7 +362,7 @@ def _chain(
 
 @dataclass
 class Hypothesis:
-    """A prior for the registration (see DetectParams.register_hypotheses): its log
+    """A prior for the registration (see SegmentPriors.hypotheses): its log
     weight, the bias's mean along the path (a number or a function of s) and spread, and
     P(occupied) per stall of the geometry (None: no stall seen before)."""
 
@@ -440,19 +380,20 @@ def register_along_path(
     use: np.ndarray,
     pass_s: np.ndarray,
     pass_t: np.ndarray,
-    params: DetectParams,
+    params: RegistrationParams,
     prior_along=0.0,
     pt_w: np.ndarray | None = None,
     p_prior: np.ndarray | None = None,
     prior_sigma_m: float | None = None,
     hypotheses: list[Hypothesis] | None = None,
     cover: dict[int, tuple[float, float]] | None = None,
+    rigid_track: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """The along-path shift as it varies along the pass: (s_knots, shift_knots, info).
 
     The GPS bias wanders (a Gauss-Markov process: ~1-1.5 m rms, correlation time about a
     minute), so over a long pass one shift does not fit. The stretch of stalls is cut into
-    windows of ``register_window_m``; a place is seen within a few seconds of the probe
+    windows of ``window_m``; a place is seen within a few seconds of the probe
     passing it, so each window's points carry the bias of that moment. Each window gives
     a likelihood over shifts (``_row_loglik``); the bias process - an Ornstein-Uhlenbeck
     prior: each shift is rho times the last plus a step, rho = exp(-dt / tau) with dt the
@@ -473,10 +414,11 @@ def register_along_path(
     each alias's evidence is summed over them, so that an earlier pass's doubt is not
     taken for certainty. ``info["aliases"]``: [(offset from the chosen shift, posterior
     weight)], for judging the stalls under each alias. ``pt_w``: per point weights (see
-    occupancy: a standing probe's repeated returns count as one)."""
+    the registration stage: a standing probe's repeated returns count as one). ``rigid_track``:
+    the poses are the velocity-integrated track (agent.geo.track_smoothing), not raw fixes."""
     info = {"shift_along_m": 0.0, "confidence": 0.0, "points_used": 0, "windows": 0}
     none = (np.zeros(1), np.zeros(1), info)
-    if not params.register or not use.any() or pt_s.size == 0:
+    if not params.enabled or not use.any() or pt_s.size == 0:
         return none
     if not hypotheses:
         hypotheses = [Hypothesis(0.0, prior_along, prior_sigma_m, p_prior)]
@@ -487,16 +429,16 @@ def register_along_path(
         return none
     lo = min(r.lo for r in rows0)
     hi = max(r.hi for r in rows0)
-    W = params.register_window_m
+    W = params.window_m
     n_win = max(1, int(np.ceil((hi - lo) / W)))
     edges = lo + np.arange(n_win + 1) * (hi - lo) / n_win
     centres = 0.5 * (edges[:-1] + edges[1:])
     t_c = np.interp(centres, pass_s, pass_t)
-    sig = params.register_prior_sigma_m
+    sig = params.prior_sigma_m
     rho = np.ones(n_win)
-    # along the pass, the placement error of the track changes as slowly as the track's
-    # own window lets it (a velocity-integrated track is rigid); between passes, as the bias
-    tau = params.register_track_tau_s if params.track_window_s > 0 else params.register_bias_tau_s
+    # along the pass, the placement error of a velocity-integrated track changes as slowly
+    # as its integration drifts; of a track from the raw fixes, as the bias wanders
+    tau = params.track_tau_s if rigid_track else params.bias_tau_s
     rho[1:] = np.exp(-np.abs(np.diff(t_c)) / tau)
     pitch = min(r.pitch for r in rows0)
     per_h = []  # (hypothesis, ll, ll_alias, mu, sig0)
@@ -508,7 +450,7 @@ def register_along_path(
             else _rows(pt_s, pt_side, w_pt, geo, use, shifts, params, h.p_prior, cover)
         )
         ll, used = _window_logliks(rows, edges, shifts)
-        ll_alias, _ = _window_logliks(rows, edges, shifts, _N_EFF_ALIAS / _N_EFF_STALL)
+        ll_alias, _ = _window_logliks(rows, edges, shifts, params.n_eff_alias / params.n_eff_stall)
         pa = h.prior_along
         mu = np.broadcast_to(
             np.asarray(pa(centres) if callable(pa) else pa, float), (n_win,)
@@ -516,7 +458,7 @@ def register_along_path(
         sig0 = h.prior_sigma_m if h.prior_sigma_m is not None else sig
         if h.prior_t is not None:
             # the bias process from then to when the probe passed each window
-            r = np.exp(-np.maximum(t_c - h.prior_t, 0.0) / params.register_bias_tau_s)
+            r = np.exp(-np.maximum(t_c - h.prior_t, 0.0) / params.bias_tau_s)
             mu = r * mu
             sig0 = float(np.sqrt(sig * sig * (1 - r[0] ** 2) + (r[0] * sig0) ** 2))
         per_h.append((h, ll, ll_alias, mu, sig0))
@@ -586,31 +528,6 @@ def register_along_path(
     return centres, knots, info
 
 
-def row_angle_deg(stalls: StallMapUtm, geo: StallGeometry, frame: PathFrame) -> np.ndarray:
-    """The angle (degrees, 0..90) between each stall's row and the path where the path
-    passes it. The row's direction is the line to the nearest neighbouring stall of the
-    same side (a row is a line of stalls, whatever their kind or angle), or for a stall
-    alone the side it shows the path."""
-    n = len(stalls)
-    if n == 0:
-        return np.zeros(0)
-    c = stalls.centers_m
-    mids, inward, front, _ = stall_fronts(stalls, frame)
-    row = np.column_stack([-inward[:, 1], inward[:, 0]])  # along the front
-    d = c[None, :, :] - c[:, None, :]
-    dist = np.hypot(d[..., 0], d[..., 1])
-    same = geo.side[None, :] == geo.side[:, None]
-    dist = np.where(same & (dist > 1e-6), dist, np.inf)
-    j = np.argmin(dist, axis=1)
-    near = dist[np.arange(n), j] <= 1.5 * np.maximum(front, 1.0)
-    dn = d[np.arange(n), j]
-    dn = dn / np.maximum(np.hypot(dn[:, 0], dn[:, 1]), 1e-9)[:, None]
-    row = np.where(near[:, None], dn, row)
-    tang = frame.tangent_at(geo.center)
-    cosang = np.abs(np.sum(row * tang, axis=1))
-    return np.degrees(np.arccos(np.clip(cosang, 0.0, 1.0)))
-
-
 def register_lateral(
     pt_s: np.ndarray,
     pt_l: np.ndarray,
@@ -618,6 +535,7 @@ def register_lateral(
     use: np.ndarray,
     shift_along: float,
     max_shift_m: float,
+    inset_m: float,
 ) -> float:
     """The signed lateral shift (m, to the left) to add to the stalls' l: the points'
     nearest face against the stalls' fronts (plus the bumper inset), per side, averaged
@@ -642,7 +560,7 @@ def register_lateral(
         face = float(np.percentile(np.abs(pt_l[sel]), 10))
         front = float(np.median(geo.front[st]))
         # the map's front must move by (face - inset - front) away from the path
-        est.append(side * (face - _INSET_M - front))
+        est.append(side * (face - inset_m - front))
     if not est:
         return 0.0
     return float(np.clip(np.mean(est), -max_shift_m, max_shift_m))
@@ -734,71 +652,3 @@ def coarse_lateral_profile(
         pad = np.concatenate([[v[0]], v, [v[-1]]])
         v = np.median(np.stack([pad[:-2], pad[1:-1], pad[2:]]), axis=0)
     return np.array(ks), v
-
-
-def _union(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    out: list[list[float]] = []
-    for a, b in sorted((min(a, b), max(a, b)) for a, b in intervals):
-        if out and a <= out[-1][1]:
-            out[-1][1] = max(out[-1][1], b)
-        else:
-            out.append([a, b])
-    return [(a, b) for a, b in out]
-
-
-def covered_fraction(s0: float, s1: float, intervals: list[tuple[float, float]]) -> float:
-    if s1 <= s0:
-        return 0.0
-    tot = 0.0
-    for a, b in intervals:
-        tot += max(0.0, min(b, s1) - max(a, s0))
-    return min(tot / (s1 - s0), 1.0)
-
-
-def judge(
-    geo: StallGeometry,
-    which: np.ndarray,
-    shift_along: float,
-    shift_left: float,
-    gaps: dict[int, list[tuple[float, float]]],
-    pt_s: np.ndarray,
-    pt_l: np.ndarray,
-    n_car: dict[int, float],
-    params: DetectParams,
-) -> tuple[np.ndarray, dict]:
-    """p_occupied for the stalls ``which`` (indices), and the evidence behind it."""
-    unions = {side: _union(v) for side, v in gaps.items()}
-    p = np.zeros(which.size)
-    zs = np.zeros(which.size)
-    free = np.zeros(which.size)
-    support = np.zeros(which.size)
-    absl = np.abs(pt_l)
-    side_of = np.where(pt_l >= 0, 1, -1)
-    edge = 0.5 * (1.0 - params.support_core_fraction)
-    for j, k in enumerate(which):
-        side = int(geo.side[k])
-        s0, s1 = geo.s0[k] + shift_along, geo.s1[k] + shift_along
-        ext = s1 - s0
-        free[j] = covered_fraction(s0, s1, unions.get(side, []))
-        front = geo.front[k] + side * shift_left
-        inside = (
-            (side_of == side)
-            & (pt_s >= s0 + edge * ext)
-            & (pt_s <= s1 - edge * ext)
-            & (absl >= front - 1.5)
-            & (absl <= front + geo.depth[k])
-        )
-        # enough returns, and spread across the stall as a car's face spreads them (a
-        # bollard or a sign in front of an empty stall is one spot)
-        ref = max(params.support_points_fraction * n_car.get(side, 0.0), 1.0)
-        a, b = s0 + edge * ext, s1 - edge * ext
-        nb = max(1, int(round((b - a) / _COVER_BIN_M)))
-        hit = np.unique(np.clip(((pt_s[inside] - a) / (b - a) * nb).astype(int), 0, nb - 1))
-        spread = min(hit.size / nb / 0.5, 1.0)
-        support[j] = min(float(inside.sum()) / ref, 1.0) * spread
-        z = params.gap_weight * (params.gap_threshold - free[j]) + params.support_weight * (
-            support[j] - 0.5
-        )
-        zs[j] = z
-        p[j] = 1.0 / (1.0 + np.exp(-z))
-    return p, {"free_fraction": free, "support": support, "z": zs}
