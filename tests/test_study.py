@@ -4,6 +4,7 @@ one-step judgement, and a quick study on one tiny simulated trip."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -149,6 +150,10 @@ def test_quick_study_of_one_tiny_trip_writes_the_report_and_every_figure(
         assert len(data) > 5000, name
         assert f"]({name})" in md, name
     assert "15.23 %" in md and "32.62 %" in md  # the paper's column
+    # the reliability table: p_occupied's bins with their stalls, summing to what was judged
+    rel = md.split("## e. Does p_occupied mean what it says?")[1].split("\n## ")[0]
+    counts = [int(m) for m in re.findall(r"\| \w+-street \| [0-9.]+-[0-9.]+ \| (\d+) \|", rel)]
+    assert len(counts) >= 6 and sum(counts) > 0
     doc = json.loads((out / "results.json").read_text())
     assert doc["trips"][0]["role"] == "train" and doc["trips"][0]["segments"] >= 1
     assert "msc" in doc["step_one"]["off-street"]

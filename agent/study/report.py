@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.evaluate import reliability
 from agent.study import bandwidth as bw_mod
 from agent.study import steps as steps_mod
 from agent.study.data import OFF_STREET, ON_STREET, SETTINGS
@@ -257,6 +258,24 @@ def _segments_section(R) -> str:
     )
 
 
+def _reliability_section(R) -> str:
+    """p_occupied's bins against the share of their stalls truly occupied (the test
+    trips, this detector): where p means what it says, the share lies inside its bin."""
+    rows = []
+    for setting in SETTINGS:
+        judged = [
+            ("", p, occ)
+            for sc in R.test_scores.get("ours", [])
+            if sc.setting == setting
+            for p, occ in sc.judged
+        ]
+        for lo, hi, n, share, right in reliability(judged):
+            rows.append([setting, f"{lo:.1f}-{hi:.1f}", str(n), _pct(share), _pct(right)])
+    if not rows:
+        return "*No test stalls with truth.*"
+    return table(["setting", "p_occupied", "stalls", "truly occupied", "judged right"], rows)
+
+
 def _regression_section(R) -> str:
     rows = []
     for variant, label in (("paper", "paper's method"), ("ours", "ours")):
@@ -390,6 +409,15 @@ def write_report(R) -> Path:
         _regression_section(R),
         "",
         _img(R, "speed", "error rate against speed"),
+        "",
+        "## e. Does p_occupied mean what it says? (reliability)",
+        "",
+        "Each stall judged on the test trips by this detector, binned by its p_occupied, "
+        "against the share of the bin's stalls truly occupied: calibrated, that share lies "
+        "inside the bin, and of the stalls judged with p >= 0.9 or < 0.1 at least 95 % are "
+        "right.",
+        "",
+        _reliability_section(R),
         "",
         "## A test trip, stall by stall (`parkagent plot`)",
         "",

@@ -26,6 +26,9 @@ class SegmentScore:
     role: str
     speed_mph: float
     counts: Counts
+    # (p_occupied, truly occupied) of every stall judged that the truth knows: the
+    # reliability table's rows
+    judged: list[tuple[float, bool]] = dataclasses.field(default_factory=list)
 
     @property
     def observed(self) -> int:
@@ -40,12 +43,18 @@ class SegmentScore:
 
 
 def score_segment(trip: StudyTrip, rec: SegmentRecord, result: SegmentResult) -> SegmentScore:
+    judged = []
     if trip.truth is None:
         counts = Counts()
     else:
         ev = evaluate_messages([segment_message(rec, result)], trip.truth, trip.kinds)
         counts = ev.total
-    return SegmentScore(rec.key, trip.name, rec.setting, rec.role, rec.speed_mph, counts)
+        t0, t1 = rec.segment.t_start, rec.segment.t_end
+        for st in result.stalls:
+            occ = trip.truth.occupied_at(st.id, t0, t1)
+            if occ is not None:
+                judged.append((float(st.p_occupied), bool(occ)))
+    return SegmentScore(rec.key, trip.name, rec.setting, rec.role, rec.speed_mph, counts, judged)
 
 
 def pooled(scores: Iterable[SegmentScore]) -> Counts:
