@@ -160,19 +160,7 @@ def ray_counts(
         return RayCounts(hits, passes, np.zeros(n))
     w = np.ones(m) if weights is None else np.asarray(weights, float)
     bu, bv0, bv1, fu, fv0, fv1, ib = _bands(stalls)
-    # The (ray, stall) pairs that can touch: the ray's midpoint within half its length
-    # plus the stall's half diagonal of the stall's centre.
-    centre = stalls.mid + stalls.inward * (0.5 * stalls.depth_m)[:, None]
-    half_diag = 0.5 * np.hypot(stalls.width_m, stalls.depth_m)
-    mid_r = 0.5 * (origins + points)
-    half_len = 0.5 * np.hypot(*(points - origins).T)
-    radius = float(half_len.max() + half_diag.max())
-    pairs = cKDTree(mid_r).sparse_distance_matrix(cKDTree(centre), radius, output_type="ndarray")
-    if pairs.size == 0:
-        return RayCounts(hits, passes, np.zeros(n))
-    i, k = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-    near = pairs["v"] <= half_len[i] + half_diag[k]
-    i, k = i[near], k[near]
+    i, k = _pairs_near(stalls, origins, points)
     # both ends of each ray in the stall's frame: u across a car's axis, v along it
     across = stalls.across
     dp = points[i] - stalls.mid[k]
@@ -214,6 +202,22 @@ def ray_counts(
     )
     spread = _spread(k[inner], u_p[inner], v_p[inner], n, noise_sd_m)
     return RayCounts(hits, passes, spread)
+
+
+def _pairs_near(stalls: StallFrames, origins, points) -> tuple[np.ndarray, np.ndarray]:
+    """(ray, stall) pairs whose ray's midpoint lies within half its length plus the
+    stall's half diagonal of the stall's centre: every pair that can touch."""
+    centre = stalls.mid + stalls.inward * (0.5 * stalls.depth_m)[:, None]
+    half_diag = 0.5 * np.hypot(stalls.width_m, stalls.depth_m)
+    mid_r = 0.5 * (origins + points)
+    half_len = 0.5 * np.hypot(*(points - origins).T)
+    radius = float(half_len.max() + half_diag.max())
+    pairs = cKDTree(mid_r).sparse_distance_matrix(cKDTree(centre), radius, output_type="ndarray")
+    if pairs.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    i, k = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+    near = pairs["v"] <= half_len[i] + half_diag[k]
+    return i[near], k[near]
 
 
 def _spread(k, u, v, n: int, noise_sd_m: float) -> np.ndarray:

@@ -34,6 +34,7 @@ import numpy as np
 from scipy.special import gammaln
 
 from agent.detect.freespace import StallEvidence
+from agent.detect.grouped import run_positions
 from agent.detect.stallframe import StallGeometry
 
 
@@ -164,6 +165,26 @@ def covered_fraction(s0: float, s1: float, intervals: list[tuple[float, float]])
     return min(tot / (s1 - s0), 1.0)
 
 
+def covered_lengths(s0: np.ndarray, s1: np.ndarray, intervals) -> np.ndarray:
+    """How much of each [s0, s1] the disjoint, sorted ``intervals`` cover (m)."""
+    s0, s1 = np.asarray(s0, float), np.asarray(s1, float)
+    if not intervals:
+        return np.zeros(s0.shape)
+    iv = np.asarray(intervals, float)
+    a, b = iv[:, 0], iv[:, 1]
+    # covered length below x: the whole intervals before it and the part of the one it
+    # falls in
+    before = np.concatenate([[0.0], np.cumsum(b - a)])
+
+    def below(x):
+        k = np.searchsorted(a, x, side="right")  # intervals starting at or before x
+        part = np.where(k > 0, np.clip(x - a[np.maximum(k - 1, 0)], 0.0, None), 0.0)
+        part = np.minimum(part, np.where(k > 0, (b - a)[np.maximum(k - 1, 0)], 0.0))
+        return before[np.maximum(k - 1, 0)] * (k > 0) + part
+
+    return np.maximum(below(s1) - below(s0), 0.0)
+
+
 def gap_log_odds(
     geo: StallGeometry,
     which: np.ndarray,
@@ -177,33 +198,46 @@ def gap_log_odds(
     """The gaps' log-odds of occupied for the stalls ``which`` (indices into ``geo``,
     moved ``shift_along`` along the path), from the gaps per side (s intervals) and the
     clustered points (s, l), and the evidence behind it."""
-    unions = {side: union(v) for side, v in gaps.items()}
-    z = np.zeros(which.size)
+    which = np.asarray(which, int)
+    side = geo.side[which]
+    s0 = geo.s0[which] + shift_along
+    s1 = geo.s1[which] + shift_along
+    ext = s1 - s0
     free = np.zeros(which.size)
-    support = np.zeros(which.size)
-    absl = np.abs(pt_l)
-    side_of = np.where(pt_l >= 0, 1, -1)
+    for sd, iv in gaps.items():
+        m = side == sd
+        if m.any():
+            free[m] = covered_lengths(s0[m], s1[m], union(iv))
+    free = np.minimum(free / np.where(ext > 0, ext, np.inf), 1.0)
+    # the support: the clustered points in the middle of each stall's extent, from in front
+    # of its front line to its back, and how far they spread across that middle
     edge = 0.5 * (1.0 - params.support_core_fraction)
-    for j, k in enumerate(which):
-        side = int(geo.side[k])
-        s0, s1 = geo.s0[k] + shift_along, geo.s1[k] + shift_along
-        ext = s1 - s0
-        free[j] = covered_fraction(s0, s1, unions.get(side, []))
-        a, b = s0 + edge * ext, s1 - edge * ext
-        inside = (
-            (side_of == side)
-            & (pt_s >= a)
-            & (pt_s <= b)
-            & (absl >= geo.front[k] - params.support_front_m)
-            & (absl <= geo.front[k] + geo.depth[k])
-        )
-        # enough returns, and spread across the stall as a car's face spreads them
-        ref = max(params.support_points_fraction * n_car.get(side, 0.0), 1.0)
-        nb = max(1, int(round((b - a) / params.cover_bin_m)))
-        hit = np.unique(np.clip(((pt_s[inside] - a) / (b - a) * nb).astype(int), 0, nb - 1))
-        spread = min(hit.size / nb / 0.5, 1.0)
-        support[j] = min(float(inside.sum()) / ref, 1.0) * spread
-        z[j] = params.gap_weight * (params.gap_threshold - free[j]) + params.support_weight * (
-            support[j] - 0.5
-        )
+    a, b = s0 + edge * ext, s1 - edge * ext
+    nb = np.maximum(1, np.round((b - a) / params.cover_bin_m).astype(int))
+    order = np.argsort(pt_s, kind="stable")
+    ps, pl = pt_s[order], pt_l[order]
+    lo = np.searchsorted(ps, a, side="left")
+    hi = np.searchsorted(ps, b, side="right")
+    j, k = run_positions(np.maximum(hi - lo, 0))  # (stall, point in its core's s-range)
+    idx = lo[j] + k
+    absl = np.abs(pl[idx])
+    inside = (
+        (np.where(pl[idx] >= 0, 1, -1) == side[j])
+        & (absl >= geo.front[which][j] - params.support_front_m)
+        & (absl <= geo.front[which][j] + geo.depth[which][j])
+    )
+    j, idx = j[inside], idx[inside]
+    count = np.bincount(j, minlength=which.size).astype(float)
+    width = np.where(b > a, b - a, np.inf)
+    bins = np.clip(((ps[idx] - a[j]) / width[j] * nb[j]).astype(int), 0, nb[j] - 1)
+    hit = np.zeros(which.size)
+    if j.size:
+        key = np.unique(j * (int(nb.max()) + 1) + bins)
+        hit = np.bincount(key // (int(nb.max()) + 1), minlength=which.size).astype(float)
+    spread = np.minimum(hit / nb / 0.5, 1.0)
+    ref = np.array(
+        [max(params.support_points_fraction * n_car.get(int(sd), 0.0), 1.0) for sd in side]
+    )
+    support = np.minimum(count / ref, 1.0) * spread
+    z = params.gap_weight * (params.gap_threshold - free) + params.support_weight * (support - 0.5)
     return z, {"free_fraction": free, "support": support}

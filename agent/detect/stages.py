@@ -415,11 +415,17 @@ def judge(ctx: SegmentContext) -> None:
     p = np.zeros(which.size)
     wsum = 0.0
     per_alias = []
-    for off, w in ctx.reg.aliases:
+    # the rays' evidence under every alias in one pass over the rays
+    aliases = ctx.reg.aliases
+    ev_all = rays.evidence(
+        _stacked([_moved_along(sf, ctx.frame, centre + off, off) for off, _ in aliases])
+    )
+    n = which.size
+    for i, (off, w) in enumerate(aliases):
         gap_z, _ = judgement.gap_log_odds(
             ctx.geo, which, off, ctx.gap_s, ctx.s_pt[cp], ctx.l_pt[cp], n_car, params.gaps
         )
-        ev = rays.evidence(_moved_along(sf, ctx.frame, centre + off, off))
+        ev = _rows_of(ev_all, slice(i * n, (i + 1) * n))
         ray_z = judgement.ray_log_odds(ev, params.judge)
         pk = judgement.p_occupied(ray_z, gap_z, params.judge)
         p += w * pk
@@ -714,13 +720,23 @@ class _Rays:
         org = freespace.sensor_origins(
             ctx.xy[:, 0], ctx.xy[:, 1], pts.fwd_m, pts.left_m, mx[sid], my[sid], heading
         )
-        cyc = np.unique(np.column_stack([pts.sensor.astype(float), pts.t]), axis=0)
+        # the sensor cycles: every (sensor, time) that gave a detection, once
+        order = np.lexsort((pts.t, pts.sensor))
+        st, tt = pts.sensor[order], pts.t[order]
+        first = np.concatenate([[True], (np.diff(st) != 0) | (np.diff(tt) != 0)])
+        cyc = np.column_stack([st[first].astype(float), tt[first]])
         mounts = [
             (s.id, s.x_m, s.y_m, np.radians(s.yaw_deg), np.radians(s.fov_deg) / 2, s.range_m)
             for s in vehicle.sensors
         ]
         return _Rays(
-            org[keep], ctx.xy[keep], cyc[:, 1], cyc[:, 0], ctx.poses_map, mounts, ctx.noise_sd_m
+            org[keep],
+            ctx.xy[keep],
+            cyc[:, 1],
+            cyc[:, 0],
+            ctx.poses_map,
+            mounts,
+            ctx.noise_sd_m,
         )
 
     def evidence(self, sf: StallFrames) -> freespace.StallEvidence:
@@ -738,6 +754,22 @@ def _mount_tables(vehicle: VehicleConfig) -> tuple[np.ndarray, np.ndarray]:
     for s in vehicle.sensors:
         mx[s.id], my[s.id] = s.x_m, s.y_m
     return mx, my
+
+
+def _stacked(frames: list[StallFrames]) -> StallFrames:
+    """Several stalls' frames as one (their rows one after another)."""
+    return StallFrames(
+        *(
+            np.concatenate([getattr(f, fl.name) for f in frames])
+            for fl in dataclasses.fields(StallFrames)
+        )
+    )
+
+
+def _rows_of(ev: freespace.StallEvidence, rows: slice) -> freespace.StallEvidence:
+    return freespace.StallEvidence(
+        *(getattr(ev, fl.name)[rows] for fl in dataclasses.fields(freespace.StallEvidence))
+    )
 
 
 def _moved_along(sf: StallFrames, frame: PathFrame, s_at: np.ndarray, off: float) -> StallFrames:
