@@ -10,15 +10,21 @@ raw radar sees:
   face it shows (so the points wander along a bumper or a flank from cycle to cycle).
   Now and then a large vehicle is split into two objects, as real trackers do.
 * Only what the sensor can see: inside its field of view and range, and not hidden behind
-  another car (rays are tested against the other cars' rectangles; when the nearest point
-  is hidden, the visible part of the silhouette is reported instead).
+  another body (rays are tested against the rectangles of every vehicle, parked or moving,
+  and of every hedge, wall, fence and bush piece; when the nearest point is hidden, the
+  visible part of the silhouette is reported instead). A long reflector is a chain of
+  pieces (agent.sim.world), so its face returns several objects along it.
 * Detection is not certain: the probability falls off towards the edge of the beam and, by
   the radar equation (softened by the tracker's thresholds), with range the sooner the
-  smaller the RCS: a pole or a pedestrian fades before a car does.
+  smaller the RCS: a pole, a motorcycle or a pedestrian fades before a car does. The RCS a
+  target shows fluctuates from cycle to cycle by its kind (foliage ~5 dB, a car's body not
+  beyond the measurement's noise), and a flat face (a wall, a fence, a box truck's side)
+  loses by its incidence: strong where the ray meets it square, weak at a graze.
 * Noise in range (0.10 m + 1.2 %) and azimuth (~0.9 deg, worse at the edge of the beam),
-  in the relative velocities; RCS fluctuates from cycle to cycle (~2 dB).
+  in the relative velocities; the measured RCS has ~2 dB of noise.
 * False objects: ground clutter, curb returns (curbs are the typical stationary clutter of
-  a parking scene) and multipath ghosts behind real targets at 1.4-2x their range.
+  a parking scene) and multipath ghosts behind real reflectors at 1.4-2x their range, the
+  more the flatter the mirror (a wall three times a car's rate).
 * At most 32 objects per sensor and cycle: the nearest are kept, as the sensor sorts by
   range.
 * DynProp from the object's own motion relative to the probe's direction (stationary /
@@ -48,12 +54,19 @@ from agent.radar.detections import (
     DYNPROP_UNKNOWN,
 )
 from agent.sim.world import (
+    KIND_BUSH,
     KIND_CAR,
+    KIND_FENCE,
+    KIND_HEDGE,
     KIND_HYDRANT,
+    KIND_MOTORCYCLE,
     KIND_PEDESTRIAN,
     KIND_POLE,
     KIND_SIGN,
     KIND_TREE,
+    KIND_TRUCK,
+    KIND_WALL,
+    OCCLUDER_KINDS,
 )
 
 # Truth codes of reports that are no object.
@@ -62,7 +75,8 @@ TRUTH_GHOST = -2
 TRUTH_CURB = -3
 
 # ARS object classes (Obj_3_Extended.Class).
-CLASS_POINT, CLASS_CAR, CLASS_PEDESTRIAN = 0, 1, 3
+CLASS_POINT, CLASS_CAR, CLASS_TRUCK, CLASS_PEDESTRIAN, CLASS_MOTORCYCLE = 0, 1, 2, 3, 4
+CLASS_WIDE = 6  # what a tracker calls a wide stationary structure: walls, hedges, fences
 
 
 @dataclass
@@ -86,7 +100,9 @@ class RadarParams:
     chunk_s: float = 8.0
 
 
-# kind -> (base detection probability, class)
+# kind -> base detection probability (at close range, mid-beam). Foliage returns are
+# diffuse and weak: a hedge piece or a bush is found in about half the cycles; a wall's
+# face nearly always; a motorcycle's sparse frame less often than a car's body.
 _KIND_P0 = {
     KIND_CAR: 0.95,
     KIND_POLE: 0.80,
@@ -94,8 +110,41 @@ _KIND_P0 = {
     KIND_TREE: 0.60,
     KIND_SIGN: 0.45,
     KIND_PEDESTRIAN: 0.70,
+    KIND_MOTORCYCLE: 0.75,
+    KIND_TRUCK: 0.97,
+    KIND_HEDGE: 0.50,
+    KIND_WALL: 0.92,
+    KIND_FENCE: 0.75,
+    KIND_BUSH: 0.50,
 }
-_KIND_CLASS = {KIND_CAR: CLASS_CAR, KIND_PEDESTRIAN: CLASS_PEDESTRIAN}
+_KIND_CLASS = {
+    KIND_CAR: CLASS_CAR,
+    KIND_PEDESTRIAN: CLASS_PEDESTRIAN,
+    KIND_MOTORCYCLE: CLASS_MOTORCYCLE,
+    KIND_TRUCK: CLASS_TRUCK,
+    KIND_HEDGE: CLASS_WIDE,
+    KIND_WALL: CLASS_WIDE,
+    KIND_FENCE: CLASS_WIDE,
+}
+# Cycle-to-cycle fluctuation of the RCS a target presents (dB rms), on top of the
+# measurement's own noise: foliage is many small scatterers that move in the wind and add
+# up differently every cycle (Swerling-like); a flat wall or a car body hardly changes.
+_KIND_FLUCT_DB = {KIND_HEDGE: 5.0, KIND_BUSH: 5.0, KIND_FENCE: 2.5, KIND_MOTORCYCLE: 3.0}
+# A flat face returns most where the ray meets it square and less the more obliquely
+# (specular): loss in dB at grazing incidence, scaled by 1 - cos(incidence). A hedge is
+# rough at the wavelength: no such loss.
+_KIND_SPECULAR_DB = {KIND_WALL: 14.0, KIND_FENCE: 8.0, KIND_TRUCK: 6.0}
+# Multipath ghosts per reflector, as a multiple of RadarParams.ghost_prob: a double bounce
+# needs a good mirror; a wall is the best, a box truck's flat side next, a car's curved body
+# the reference, a motorcycle's frame a poor one.
+_KIND_GHOST = {
+    KIND_CAR: 1.0,
+    KIND_TRUCK: 1.5,
+    KIND_WALL: 3.0,
+    KIND_FENCE: 1.0,
+    KIND_MOTORCYCLE: 0.5,
+}
+_OCCLUDER_MIN_HALF_M = 0.25  # an object narrower than 0.5 m casts no shadow worth modelling
 
 
 @dataclass
@@ -313,7 +362,9 @@ class RadarSimulator:
         sx, sy, syaw = S["sx"][cyc], S["sy"][cyc], S["syaw"][cyc]
         half, rmax = S["half"][cyc], S["rmax"][cyc]
         out = []
-        reach = float(rmax.max()) + 4.0
+        # The largest object's half-diagonal: a box truck's centre may lie beyond the range.
+        r_obj = 0.5 * float(np.max(np.hypot(objs.length_m, objs.width_m))) if len(objs) else 0.0
+        reach = float(rmax.max()) + max(4.0, r_obj + 1.0)
         x_lo, x_hi = sx.min() - reach, sx.max() + reach
         y_lo, y_hi = sy.min() - reach, sy.max() + reach
         t_lo, t_hi = tc.min(), tc.max()
@@ -484,19 +535,31 @@ class RadarSimulator:
         ok1 = _in_view(X1, Y1, half, rmax)
         X1 = np.where(ok1, X1, Xv)
         Y1 = np.where(ok1, Y1, Yv)
-        # Detection probability: beam edge and range (radar equation, softened).
+        # The RCS the target shows this cycle: its mean, its kind's fluctuation, and for a
+        # flat face the specular loss at the incidence of the ray on the face it hit.
         r1 = np.hypot(X1, Y1)
         az1 = np.arctan2(Y1, X1)
+        fluct = np.select([p.kind == k for k in _KIND_FLUCT_DB], list(_KIND_FLUCT_DB.values()), 0)
+        spec = np.select(
+            [p.kind == k for k in _KIND_SPECULAR_DB], list(_KIND_SPECULAR_DB.values()), 0
+        )
+        nx = np.where(end_face, p.ca, -p.sa)  # the face's normal, sensor frame
+        ny = np.where(end_face, p.sa, p.ca)
+        cos_inc = np.abs(X1 * nx + Y1 * ny) / np.maximum(r1, 1e-9)
+        rcs_now = p.rcs + rng.normal(0.0, 1.0, n) * fluct - spec * (1.0 - cos_inc)
+        # Detection probability: beam edge and range (radar equation, softened).
         p0 = np.select([p.kind == k for k in _KIND_P0], list(_KIND_P0.values()), 0.5)
         edge = 1.0 - 0.45 * np.clip((np.abs(az1) / half - 0.7) / 0.3, 0, 1)
-        r50 = rmax * 1.25 * 10 ** ((p.rcs - 10.0) / 60.0)
+        r50 = rmax * 1.25 * 10 ** ((rcs_now - 10.0) / 60.0)
         p_range = 1.0 / (1.0 + np.exp((r1 - r50) / (0.12 * r50)))
         detected = visible & (rng.random(n) < p0 * edge * p_range)
         # A second report on the same vehicle (a split track), mostly long vehicles.
-        p_split = np.where(p.kind == KIND_CAR, np.where(p.hl > 2.6, 2.5, 1.0) * P.split_prob, 0.0)
+        long_body = np.isin(p.kind, (KIND_CAR, KIND_TRUCK))
+        p_split = np.where(long_body, np.where(p.hl > 2.6, 2.5, 1.0) * P.split_prob, 0.0)
         split = detected & (rng.random(n) < p_split)
-        # Occlusion of the chosen points by the other cars of the cycle.
-        occluder = (p.kind == KIND_CAR) & (p.hl > 1.0)
+        # Occlusion of the chosen points by the other bodies of the cycle: vehicles (parked
+        # and moving), hedges, walls, fences, bushes.
+        occluder = np.isin(p.kind, OCCLUDER_KINDS) & (np.maximum(p.hl, p.hw) > _OCCLUDER_MIN_HALF_M)
         di = np.flatnonzero(detected)
         blocked = _occluded(p.cyc[di], X1[di], Y1[di], p.obj[di], p, occluder)
         PX, PY = X1[di].copy(), Y1[di].copy()
@@ -553,7 +616,7 @@ class RadarSimulator:
             "vgx": p.vgx[idx],
             "vgy": p.vgy[idx],
             "kind": p.kind[idx],
-            "rcs": p.rcs[idx],
+            "rcs": rcs_now[idx],
             "moving": p.moving[idx],
             "truth": p.obj[idx],
             "split": split_flag,
@@ -679,7 +742,10 @@ class RadarSimulator:
         rm = r + rng.normal(0, 1, nr) * sig_r
         azm = az + rng.normal(0, 1, nr) * sig_az
         # Ghosts: a double bounce between the probe and a car shows it again farther away.
-        g = np.flatnonzero((real["kind"] == KIND_CAR) & (rng.random(nr) < P.ghost_prob))
+        g_mult = np.select(
+            [real["kind"] == k for k in _KIND_GHOST], list(_KIND_GHOST.values()), 0.0
+        )
+        g = np.flatnonzero(rng.random(nr) < P.ghost_prob * g_mult)
         g_r = rm[g] * rng.uniform(1.4, 2.0, g.size)
         g_ok = g_r <= S["rmax"][real["cyc"][g]]
         g = g[g_ok]
@@ -803,8 +869,8 @@ class RadarSimulator:
         rms_lat = _rms_code(r_sel * np.radians(P.az_sigma_deg))
         ones = np.ones(m)
         obj_class = np.full(m, CLASS_POINT, np.int8)
-        obj_class[sel["kind"] == KIND_CAR] = CLASS_CAR
-        obj_class[sel["kind"] == KIND_PEDESTRIAN] = CLASS_PEDESTRIAN
+        for k, cls in _KIND_CLASS.items():
+            obj_class[sel["kind"] == k] = cls
         orient = np.degrees(_wrap(sel["heading"]))
         ln = np.maximum(sel["len"] + rng.normal(0, 0.3, m), 0.2)
         wd = np.maximum(sel["wid"] + rng.normal(0, 0.15, m), 0.2)

@@ -1,9 +1,12 @@
 """What a simulated world holds: stalls, reflecting objects (static and moving) and curbs.
 
 Every reflecting object is an oriented rectangle in the world plane (UTM metres): parked and
-moving cars are their footprints; a pole, a hydrant or a tree trunk is a small square, which
-is all a radar at bumper height sees of it. Arrays, not objects per car, because the radar
-model tests every sensor cycle against every object near it.
+moving vehicles are their footprints; a pole, a hydrant or a tree trunk is a small square,
+which is all a radar at bumper height sees of it; a bush is its crown's footprint. A long
+reflector (a hedge, a wall, a fence) is a chain of pieces a few metres long, one object
+each, because an SRR's tracker reports such a face as several objects along it. Arrays, not
+objects per car, because the radar model tests every sensor cycle against every object near
+it.
 """
 
 from __future__ import annotations
@@ -19,7 +22,46 @@ KIND_HYDRANT = 2
 KIND_TREE = 3  # trunk
 KIND_SIGN = 4  # sign post
 KIND_PEDESTRIAN = 5
-KIND_NAMES = ("car", "pole", "hydrant", "tree", "sign", "pedestrian")
+KIND_MOTORCYCLE = 6
+KIND_TRUCK = 7  # a box truck (vans and long pickups are cars: the same body, longer)
+KIND_HEDGE = 8  # one piece of a hedge
+KIND_WALL = 9  # one piece of a masonry or concrete wall
+KIND_FENCE = 10  # one piece of a board or metal-panel fence
+KIND_BUSH = 11  # a shrub on an island or in a tree lawn
+KIND_NAMES = (
+    "car",
+    "pole",
+    "hydrant",
+    "tree",
+    "sign",
+    "pedestrian",
+    "motorcycle",
+    "truck",
+    "hedge",
+    "wall",
+    "fence",
+    "bush",
+)
+# What can be parked in a stall (and so makes it occupied).
+VEHICLE_KINDS = (KIND_CAR, KIND_MOTORCYCLE, KIND_TRUCK)
+# Long reflectors laid down as chains of pieces.
+EXTENDED_KINDS = (KIND_HEDGE, KIND_WALL, KIND_FENCE)
+# What hides what stands behind it from a radar at bumper height: bodies, foliage, walls.
+# Poles, trunks, posts and people are too thin to cast a shadow worth modelling.
+OCCLUDER_KINDS = (
+    KIND_CAR,
+    KIND_MOTORCYCLE,
+    KIND_TRUCK,
+    KIND_HEDGE,
+    KIND_WALL,
+    KIND_FENCE,
+    KIND_BUSH,
+)
+
+
+def is_vehicle(kind) -> np.ndarray:
+    """Elementwise: can this object be parked in a stall?"""
+    return np.isin(np.asarray(kind), VEHICLE_KINDS)
 
 
 @dataclass(frozen=True)
