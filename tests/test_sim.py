@@ -310,10 +310,14 @@ def test_parked_car_points_fall_on_the_cars(pilot_res):
     # Only the right-hand sensors (1, 3, 5) see the row on the right.
     sid = cyc.sensor[rep.cycle][on_obj][cars]
     assert set(np.unique(sid)) <= {1, 3, 5}
-    # Every parked car was seen, many times.
-    parked = np.flatnonzero(o.kind == KIND_CAR)
-    seen = np.bincount(k[cars], minlength=len(o))[parked]
-    assert seen.min() >= 20
+    # Every car parked in the row was seen, many times; the cars of the unmapped row
+    # parked back to back behind it (this seed's background) only through its empty stalls.
+    parked = np.flatnonzero((o.kind == KIND_CAR) & (o.stall >= 0))
+    counts = np.bincount(k[cars], minlength=len(o))
+    assert counts[parked].min() >= 20
+    behind = np.flatnonzero((o.kind == KIND_CAR) & (o.stall < 0))
+    assert behind.size >= 10 and counts[behind].sum() > 0
+    assert np.median(counts[behind]) < 0.5 * np.median(counts[parked])
 
 
 def test_occlusion_hides_a_car_behind_a_car():
@@ -459,7 +463,8 @@ def test_radar_cycles_are_free_running_at_60_to_72_ms(pilot_res):
 
 
 def test_scene_dimensions_and_randomisation():
-    lot = build_scene("lot", SceneOptions(seed=2))
+    # The plain world's dimensions: its cars are the US fleet's (no long vehicles).
+    lot = build_scene("lot", SceneOptions(seed=2, background=False))
     occ = [bool(s.occupied) for s in lot.stalls]
     rows = {s.id[0] for s in lot.stalls}
     assert rows == {"A", "B"} and 40 <= len(lot.stalls) <= 50

@@ -21,6 +21,7 @@ OVERRIDES = (
     "--duration S     long: minimum driving time in seconds (1800)",
     "--traffic N      street / long: oncoming vehicles per minute (4-8 / 5)",
     "--back-rows      lot: add the head-to-head rows behind each row (mapped as C-/D-)",
+    "--no-background  the plain world of the same seed (see docs/simulator.md)",
     "--turnover R     lot / street / long: arrivals+departures per stall per hour (0: static; "
     "changing stalls get truth intervals)",
 )
@@ -50,6 +51,20 @@ def add_parser(sub) -> None:
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--traffic", type=float, metavar="N")
     p.add_argument("--back-rows", action="store_true")
+    p.add_argument(
+        "--no-background",
+        action="store_true",
+        help="the plain world: no rows, hedges, walls, bushes behind or around the stalls, "
+        "every vehicle a car parked square in its stall (for comparison only)",
+    )
+    p.add_argument(
+        "--pass",
+        dest="pass_style",
+        choices=("normal", "slow", "creep"),
+        default="normal",
+        help="off-street scenes: pass the stalls at the scene's speed (normal), at 0.5-1 m/s "
+        "(slow), or at 0.5-1 m/s with a stop of 3-10 s and stretches at a crawl (creep)",
+    )
     p.add_argument("--turnover", type=float, default=0.0, metavar="R")
     p.add_argument("--no-wander", action="store_true", help="drive exactly on the laid line")
     p.add_argument("--no-extended", action="store_true", help="no Obj_3_Extended frames")
@@ -145,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         traffic_per_min=args.traffic,
         back_rows=args.back_rows,
+        background=not args.no_background,
+        pass_style=args.pass_style,
         turnover_per_h=args.turnover,
         wander_m=0.0 if args.no_wander else 0.12,
         start_utc=start,

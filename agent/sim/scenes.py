@@ -20,10 +20,37 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from agent.geo.projection import UtmProjection
+from agent.sim.background import (
+    PERIMETER_GAP_M,
+    STRIP_TREE_MIN_GAP_M,
+    Backdrop,
+    Background,
+    draw_backdrop,
+    lay_frontage,
+    lay_island,
+    lay_perimeter,
+    lay_strip_trees,
+)
+from agent.sim.layout import FOREVER, REFLECTORS, Layout
 from agent.sim.probe import PROBE_LENGTH_M, PROBE_WIDTH_M, probe_vehicle
+from agent.sim.rows import (
+    Curbside,
+    Habits,
+    angled_side_m,
+    choose_occupied,
+    curbside_habits,
+    nose_in_row,
+    occupancy_intervals,
+    row_depth_m,
+    settle_curbside,
+)
+from agent.sim.stall_truth import settle_truth
 from agent.sim.trajectory import PathBuilder, Trajectory, build_trajectory
+from agent.sim.vehicles import CAR_CATALOG, draw_car
 from agent.sim.world import (
     KIND_CAR,
+    KIND_FENCE,
+    KIND_HEDGE,
     KIND_HYDRANT,
     KIND_PEDESTRIAN,
     KIND_POLE,
@@ -37,27 +64,26 @@ from agent.sim.world import (
 )
 from agent.vehicle import VehicleConfig
 
+# What the builders share with the modules they were split into (fleet and tests import
+# them from here).
+__all__ = [
+    "CAR_CATALOG",
+    "FOREVER",
+    "REFLECTORS",
+    "SCENES",
+    "Scene",
+    "SceneOptions",
+    "build_scene",
+    "choose_occupied",
+    "draw_car",
+    "occupancy_intervals",
+    "scene_descriptions",
+    "scene_from_parts",
+]
+
 MPH = 0.44704  # m/s per mile per hour
 DEFAULT_T0 = 1715695200.0  # 2024-05-14T14:00:00Z, a Tuesday 10:00 in Ann Arbor
-FOREVER = 1e12  # a parked car that stays the whole trip: present until this time
 
-# Car footprints of the US fleet (length, width ranges in m; mean RCS in dBsm at 24 GHz
-# seen from the front or rear, which grows with size): (name, share, L, W, RCS).
-CAR_CATALOG = (
-    ("compact", 0.28, (3.90, 4.65), (1.70, 1.80), 8.0),
-    ("sedan", 0.25, (4.70, 4.95), (1.80, 1.87), 10.0),
-    ("suv", 0.30, (4.50, 5.05), (1.83, 2.00), 12.0),
-    ("pickup", 0.11, (5.35, 5.95), (1.90, 2.06), 14.0),
-    ("minivan", 0.06, (5.10, 5.20), (1.96, 2.00), 13.0),
-)
-
-# Small reflectors: (side of the square the radar sees, mean RCS dBsm).
-REFLECTORS = {
-    KIND_POLE: (0.30, 8.0),  # metal light / utility pole
-    KIND_HYDRANT: (0.35, 2.0),
-    KIND_TREE: (0.40, 0.0),  # street-tree trunk
-    KIND_SIGN: (0.08, 3.0),  # sign post
-}
 PEDESTRIAN_SIZE_M = (0.35, 0.55)  # depth, shoulder width
 PEDESTRIAN_RCS_DBSM = -6.0
 
@@ -73,6 +99,12 @@ class SceneOptions:
     duration_s: float | None = None  # long: minimum driving time
     traffic_per_min: float | None = None  # street: oncoming vehicles per minute
     back_rows: bool = False  # lot: the head-to-head rows behind each row (mapped too)
+    # What real places have behind and around their stalls (agent.sim.background): on by
+    # default; off only to compare with the plain world of the same seed.
+    background: bool = True
+    # Off-street scenes: how the stalls are passed. "normal": the scene's speed; "slow":
+    # 0.5-1 m/s; "creep": 0.5-1 m/s with a stop of several seconds and stretches at a crawl.
+    pass_style: str = "normal"
     turnover_per_h: float = 0.0  # long: arrivals/departures per stall per hour
     wander_m: float = 0.12  # rms lateral wander of the driver
     start_utc: float = DEFAULT_T0
@@ -93,6 +125,7 @@ class Scene:
     params: dict = field(default_factory=dict)  # the resolved parameters (for simulation.json)
     ego_length_m: float = PROBE_LENGTH_M
     ego_width_m: float = PROBE_WIDTH_M
+    habits: Habits | None = None  # how the place parks (the fleet parks its arrivals so)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -102,82 +135,114 @@ def _doc(f) -> str:
     return " ".join((f.__doc__ or "").split())
 
 
-class _Layout:
-    """Accumulates a scene's stalls, objects, curbs while the builders lay them out."""
+_Layout = Layout  # the builders' accumulator (agent.sim.layout)
 
-    def __init__(self) -> None:
-        self.stalls: list[Stall] = []
-        self.rows: list[tuple] = []
-        self.curbs: list[tuple[float, float, float, float]] = []
-        self.movers: list[Mover] = []
+# Slow passes (SceneOptions.pass_style), drawn from a stream of their own: walking pace, as
+# a driver searching a lot row by row drives it; a stop of several seconds (waiting for a car
+# to back out, for a pedestrian); stretches of creeping below walking pace.
+PASS_STYLES = ("normal", "slow", "creep")
+PASS_STREAM = 78
+SLOW_PASS_MPS = (0.5, 1.0)
+CREEP_STOP_S = (3.0, 10.0)
+CREEP_MPS = (0.15, 0.35)
+CREEP_STRETCH_M = (2.0, 6.0)
+CREEP_STRETCHES = (1, 3)
 
-    def curb(self, F: Frame, x0: float, y0: float, x1: float, y1: float) -> None:
-        (ax, bx), (ay, by) = F.xy([x0, x1], [y0, y1])
-        self.curbs.append((float(ax), float(ay), float(bx), float(by)))
 
-    def reflector(self, F: Frame, kind: int, lx: float, ly: float, rng) -> None:
-        size, rcs = REFLECTORS[kind]
-        x, y = F.xy(lx, ly)
-        h = float(F.heading(rng.uniform(0, np.pi / 2)))
-        rcs = rcs + rng.normal(0.0, 1.5)
-        self.rows.append((float(x), float(y), h, size, size, kind, rcs, -FOREVER, FOREVER, -1))
+def _lay_pass(b: PathBuilder, length_m: float, v_mps: float, opt: SceneOptions, key: int) -> dict:
+    """The stretch of the route along the stalls, at the pass style's speeds (``key`` names
+    the stretch within the scene). Returns what was drawn, for the scene's parameters."""
+    if opt.pass_style not in PASS_STYLES:
+        raise ValueError(f"pass_style {opt.pass_style!r}: one of {', '.join(PASS_STYLES)}")
+    if opt.pass_style == "normal":
+        b.straight(length_m, v_mps)
+        return {"speed_mps": round(v_mps, 3)}
+    rng = np.random.default_rng([opt.seed, key, PASS_STREAM])
+    v = float(rng.uniform(*SLOW_PASS_MPS))
+    if opt.pass_style == "slow":
+        b.straight(length_m, v)
+        return {"speed_mps": round(v, 3)}
+    # Creep: pieces a few metres long, some at a crawl, one stop between two pieces
+    # somewhere in the middle of the stretch.
+    edges = [0.0]
+    while edges[-1] < length_m:
+        edges.append(min(length_m, edges[-1] + float(rng.uniform(*CREEP_STRETCH_M))))
+    n_piece = len(edges) - 1
+    k = min(n_piece, int(rng.integers(CREEP_STRETCHES[0], CREEP_STRETCHES[1] + 1)))
+    crawl = set(rng.choice(n_piece, size=k, replace=False).tolist())
+    s_stop = float(rng.uniform(0.3, 0.7)) * length_m
+    stop_after = int(np.argmin([abs(e - s_stop) for e in edges[1:-1]])) if n_piece > 1 else -1
+    dwell = float(rng.uniform(*CREEP_STOP_S))
+    for j in range(n_piece):
+        vj = float(rng.uniform(*CREEP_MPS)) if j in crawl else v
+        b.straight(edges[j + 1] - edges[j], vj)
+        if j == stop_after:
+            b.stop(dwell)
+    return {"speed_mps": round(v, 3), "crawl_pieces": k, "stop_s": round(dwell, 2)}
 
-    def car(self, x, y, h, length, width, rcs, t_on=-FOREVER, t_off=FOREVER, stall=-1) -> None:
-        self.rows.append(
-            (float(x), float(y), float(h), length, width, KIND_CAR, rcs, t_on, t_off, stall)
+
+def _row_kw(bg: Background | None, bd: Backdrop | None, head_room_m: float = 1.0) -> dict:
+    """nose_in_row's keywords for a row with the scene's background behind it."""
+    if bg is None:
+        return {}
+    kw = {"habits": bg.habits, "rng_bg": bg.rng, "head_room_m": head_room_m}
+    if bd is not None:
+        kw["head_room_m"] = bd.head_room_m
+        kw["head_curb"] = bd.head_curb
+    return kw
+
+
+def _lay_backdrop(
+    L: Layout,
+    F_row: Frame,
+    bg: Background,
+    bd: Backdrop,
+    prefix: str,
+    n: int,
+    stall_w: float,
+    theta_deg: float = 90.0,
+    stall_len: float = 5.5,
+    t_span: tuple[float, float] = (0.0, 0.0),
+    turnover_per_h: float = 0.0,
+) -> None:
+    """What stands behind a nose-in row laid in ``F_row`` (agent.sim.rows' frame)."""
+    rng = bg.rng
+    depth = row_depth_m(stall_len, theta_deg)
+    t = math.radians(theta_deg)
+    pitch = stall_w / math.sin(t)
+    shift = depth * math.cos(t) / math.sin(t)
+    bg.note("backdrops", {"row": prefix, **bd.as_dict()})
+    if bd.kind == "row":
+        # The next aisle's row, its head line bd.gap_m behind this one's: built from its own
+        # aisle (a frame turned round), a stall or two longer or shorter, not aligned.
+        n_b = max(3, n + int(rng.integers(-2, 3)))
+        x_off = n * pitch + shift + float(rng.uniform(-0.5, 0.5)) * pitch
+        F_back = F_row.compose(x_off, -(2 * depth + bd.gap_m), np.pi)
+        theta_b = theta_deg if bd.interlocked else 180.0 - theta_deg
+        nose_in_row(
+            L,
+            F_back,
+            rng,
+            prefix,
+            n_b,
+            stall_w,
+            choose_occupied(rng, n_b, bd.occupancy),
+            stall_len=stall_len,
+            t_span=t_span,
+            turnover_per_h=turnover_per_h if bd.mapped else 0.0,
+            occupancy=bd.occupancy,
+            head_curb=False,
+            theta_deg=theta_b,
+            mapped=bd.mapped,
+            habits=bg.habits,
+            rng_bg=rng,
+            head_room_m=bd.gap_m,
         )
-
-    def curbs_array(self) -> np.ndarray:
-        if not self.curbs:
-            return np.zeros((0, 2, 2))
-        return np.array(self.curbs, float).reshape(-1, 2, 2)
-
-
-def draw_car(rng: np.random.Generator) -> tuple[float, float, float]:
-    """(length, width, rcs) of a random car of the fleet."""
-    shares = np.array([c[1] for c in CAR_CATALOG])
-    c = CAR_CATALOG[int(rng.choice(len(CAR_CATALOG), p=shares / shares.sum()))]
-    length = float(rng.uniform(*c[2]))
-    width = float(rng.uniform(*c[3]))
-    return length, width, float(c[4] + rng.normal(0.0, 1.5))
-
-
-def choose_occupied(rng: np.random.Generator, n: int, occupancy: float) -> np.ndarray:
-    """Exactly round(occupancy n) stalls occupied, chosen at random."""
-    k = int(round(np.clip(occupancy, 0.0, 1.0) * n))
-    occ = np.zeros(n, bool)
-    occ[rng.choice(n, size=k, replace=False)] = True
-    return occ
-
-
-def occupancy_intervals(
-    rng: np.random.Generator,
-    occupied_at_start: bool,
-    occupancy: float,
-    t0: float,
-    t1: float,
-    turnover_per_h: float,
-) -> list[tuple[float, float]]:
-    """Occupied intervals of a stall over [t0, t1]: an alternating renewal process with
-    ``turnover_per_h`` changes per hour whose long-run occupied share is ``occupancy``.
-    Without turnover a stall keeps its state for the whole trip."""
-    if turnover_per_h <= 0:
-        return [(-FOREVER, FOREVER)] if occupied_at_start else []
-    occupancy = float(np.clip(occupancy, 0.05, 0.95))
-    cycle_s = 2 * 3600.0 / turnover_per_h  # one arrival and one departure per cycle
-    mean_s = {True: cycle_s * occupancy, False: cycle_s * (1 - occupancy)}
-    out: list[tuple[float, float]] = []
-    state, seg_start, t = occupied_at_start, -FOREVER, t0
-    while True:
-        t_change = t + float(rng.exponential(mean_s[state]))
-        if t_change >= t1:
-            if state:
-                out.append((seg_start, FOREVER))
-            return out
-        if state:
-            out.append((seg_start, t_change))
-        seg_start = t = t_change
-        state = not state
+    elif bd.kind == "perimeter":
+        x0, x1 = min(0.0, shift) - 2.0, n * pitch + max(0.0, shift) + 2.0
+        lay_perimeter(L, F_row, rng, x0, x1, -(depth + bd.gap_m), bd.reflector)
+        if bd.gap_m >= STRIP_TREE_MIN_GAP_M and rng.random() < 0.5:
+            lay_strip_trees(L, F_row, rng, x0, x1, -(depth + bd.gap_m / 2 + 0.1))
 
 
 def _time_of(traj: Trajectory, s_nominal: float) -> float:
@@ -295,47 +360,10 @@ def _pedestrian(
 
 
 def perpendicular_row(
-    L: _Layout,
-    F: Frame,
-    rng,
-    prefix: str,
-    n: int,
-    stall_w: float,
-    occupied: np.ndarray,
-    stall_len: float = 5.5,
-    t_span: tuple[float, float] = (0.0, 0.0),
-    turnover_per_h: float = 0.0,
-    occupancy: float = 0.7,
-    head_curb: bool = True,
-) -> None:
-    """A row of ``n`` perpendicular stalls in frame ``F``: local x runs along the row, the
-    stall ends (aisle side) lie on y = 0 and the heads at y = -stall_len (the row is on the
-    right of a car driving along +x). Occupied stalls get a car pulled in to near the head,
-    off centre and off angle; the head curb is a ground-clutter line."""
-    for i in range(n):
-        x0 = i * stall_w
-        lx = np.array([x0, x0 + stall_w, x0 + stall_w, x0])
-        ly = np.array([0.0, 0.0, -stall_len, -stall_len])
-        # counter-clockwise in the local frame (x right, y up): (x0,-len) (x1,-len) (x1,0) (x0,0)
-        px, py = F.xy(lx[::-1], ly[::-1])
-        stall = Stall(f"{prefix}-{i + 1:03d}", "perpendicular", np.stack([px, py], -1))
-        idx = len(L.stalls)
-        intervals = occupancy_intervals(rng, bool(occupied[i]), occupancy, *t_span, turnover_per_h)
-        stall.occupied = intervals
-        L.stalls.append(stall)
-        for t_on, t_off in intervals:
-            length, width, rcs = draw_car(rng)
-            head_gap = rng.uniform(0.05, 0.6)  # nose (or tail) short of the head line
-            lat = float(np.clip(rng.normal(0.0, 0.15), -0.3, 0.3))
-            yaw = float(np.clip(rng.normal(0.0, np.radians(2.0)), -0.09, 0.09))
-            cx_l = x0 + stall_w / 2 + lat
-            cy_l = -stall_len + head_gap + length / 2
-            nose_in = rng.random() < 0.8  # most drivers pull in forwards
-            h_l = -np.pi / 2 + yaw + (0.0 if nose_in else np.pi)
-            cx, cy = F.xy(cx_l, cy_l)
-            L.car(cx, cy, float(F.heading(h_l)), length, width, rcs, t_on, t_off, idx)
-    if head_curb:
-        L.curb(F, -0.2, -stall_len - 0.15, n * stall_w + 0.2, -stall_len - 0.15)
+    L: Layout, F: Frame, rng, prefix: str, n: int, stall_w: float, occupied, **kw
+):
+    """A row of ``n`` perpendicular stalls (agent.sim.rows.nose_in_row at 90 degrees)."""
+    return nose_in_row(L, F, rng, prefix, n, stall_w, occupied, **kw)
 
 
 # ------------------------------------------------------------------------ pilot
@@ -355,16 +383,33 @@ def build_pilot(opt: SceneOptions) -> Scene:
     occupied = choose_occupied(rng, n, occ_frac)
     speed = (opt.speed_mph or float(rng.uniform(5.0, 10.0))) * MPH
     clearance = 80 * 0.0254  # the paper's D: probe side to the stall ends
+    bg = Background.for_scene(opt.background, opt.seed, 1, street=False)
+    backdrop = draw_backdrop(bg.rng, occ_frac) if bg else None
     L = _Layout()
-    perpendicular_row(L, F, rng, "P", n, stall_w, occupied)
+    perpendicular_row(L, F, rng, "P", n, stall_w, occupied, **_row_kw(bg, backdrop))
     for lx in (-1.4, n * stall_w + 1.4):  # lamp posts on the islands at the row's ends
         L.reflector(F, KIND_POLE, lx, -4.0, rng)
     L.curb(F, -1.0, -0.2, -1.0, -5.5)
     L.curb(F, n * stall_w + 1.0, -0.2, n * stall_w + 1.0, -5.5)
+    if bg:
+        _lay_backdrop(L, F, bg, backdrop, "PX", n, stall_w)
+        for x_lo, x_hi, pole_x in (
+            (-3.2, -1.1, -1.4),
+            (n * stall_w + 1.1, n * stall_w + 3.2, None),
+        ):
+            avoid = [(pole_x if pole_x is not None else n * stall_w + 1.4, -4.0)]
+            lay_island(L, F, bg.rng, x_lo, x_hi, -5.3, -0.4, False, avoid)
+        _pilot_across(L, F, bg, n * stall_w, occ_frac)
     y_path = clearance + PROBE_WIDTH_M / 2
     sx, sy = F.xy(-25.0, y_path)
     b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), speed)
-    b.straight(25.0 + n * stall_w + 22.0)
+    if opt.pass_style == "normal":
+        b.straight(25.0 + n * stall_w + 22.0)
+        passes = {}
+    else:
+        b.straight(20.0)
+        passes = _lay_pass(b, 10.0 + n * stall_w, speed, opt, 1)
+        b.straight(17.0)
     traj = build_trajectory(b, opt.start_utc, rng, wander_m=opt.wander_m)
     return Scene(
         "pilot",
@@ -383,8 +428,52 @@ def build_pilot(opt: SceneOptions) -> Scene:
             "stall_length_m": 5.5,
             "clearance_m": round(clearance, 4),
             "speed_mph": round(speed / MPH, 2),
+            **({"pass": passes} if passes else {}),
+            **({"background": bg.summary()} if bg else {}),
         },
+        habits=bg.habits if bg else None,
     )
+
+
+# Across the pilot's aisle (the paper's map holds only its one row): the facing row of
+# another lot's part (in the world, not in the map), or a landscaped edge, or nothing.
+PILOT_ACROSS_SHARES = (("row", 0.4), ("edge", 0.4), ("open", 0.2))
+PILOT_AISLE_M = (6.7, 7.6)  # two-way aisles of 22-25 ft
+
+
+def _pilot_across(L: Layout, F: Frame, bg: Background, x_end: float, occ: float) -> None:
+    rng = bg.rng
+    p = np.array([w for _, w in PILOT_ACROSS_SHARES])
+    what = PILOT_ACROSS_SHARES[int(rng.choice(len(p), p=p / p.sum()))][0]
+    aisle = float(rng.uniform(*PILOT_AISLE_M))
+    bg.note("across_aisle", {"kind": what, "aisle_m": round(aisle, 2)})
+    if what == "row":
+        n = max(3, int(round(x_end / 2.7)) + int(rng.integers(-3, 2)))
+        occ_a = float(np.clip(occ + rng.normal(0.0, 0.15), 0.2, 0.95))
+        F_across = F.compose(x_end + float(rng.uniform(-1.0, 1.0)), aisle, np.pi)
+        nose_in_row(
+            L,
+            F_across,
+            rng,
+            "PA",
+            n,
+            float(rng.uniform(2.6, 2.75)),
+            choose_occupied(rng, n, occ_a),
+            mapped=False,
+            habits=bg.habits,
+            rng_bg=rng,
+        )
+    elif what == "edge":
+        # A curb at the aisle's edge, shrubs and a hedge or fence a little behind it.
+        L.curb(F, -10.0, aisle, x_end + 10.0, aisle)
+        kind = (KIND_HEDGE, KIND_FENCE)[int(rng.random() < 0.35)]
+        lay_perimeter(
+            L, F, rng, -10.0, x_end + 10.0, aisle + float(rng.uniform(1.0, 4.0)), kind, 1.0
+        )
+        x = float(rng.uniform(0.0, 6.0))
+        while x < x_end:
+            L.bush(F, x, aisle + 0.6, float(rng.uniform(0.6, 1.2)), rng)
+            x += float(rng.uniform(4.0, 12.0))
 
 
 # -------------------------------------------------------------------------- lot
@@ -402,12 +491,17 @@ def _lot_rows(
     aisle_w: float,
     t_span: tuple[float, float],
     prefix: str = "",
+    bg: Background | None = None,
 ) -> float:
     """Two rows facing an aisle along local +x (aisle centre on y = 0): row A on the right,
-    row B on the left, optional head-to-head rows C (behind A) and D (behind B). Returns the
-    x where the rows end."""
+    row B on the left, optional head-to-head rows C (behind A) and D (behind B), and with
+    background what stands behind A and B and on the islands. Returns the x where the rows
+    end."""
     half = aisle_w / 2
     turnover = opt.turnover_per_h
+    forced = opt.back_rows  # the old --back-rows: mapped rows C and D 0.3 m behind A and B
+    bd_a = draw_backdrop(bg.rng, occ) if bg and not forced else None
+    bd_b = draw_backdrop(bg.rng, occ) if bg and not forced else None
     FA = F.compose(0.0, -half, 0.0)
     perpendicular_row(
         L,
@@ -420,6 +514,7 @@ def _lot_rows(
         t_span=t_span,
         turnover_per_h=turnover,
         occupancy=occ,
+        **_row_kw(bg, bd_a, 0.3 if forced else 1.0),
     )
     # Row B, seen from the same aisle: a row of the same kind turned by 180 degrees, its
     # local x running back along the aisle (B-001 is at the far end, numbered in the
@@ -436,8 +531,9 @@ def _lot_rows(
         t_span=t_span,
         turnover_per_h=turnover,
         occupancy=occ,
+        **_row_kw(bg, bd_b, 0.3 if forced else 1.0),
     )
-    if opt.back_rows:
+    if forced:
         FC = F.compose(n_a * stall_w, -half - 2 * 5.5 - 0.3, np.pi)
         perpendicular_row(
             L,
@@ -451,6 +547,7 @@ def _lot_rows(
             turnover_per_h=turnover,
             occupancy=occ,
             head_curb=False,
+            **_row_kw(bg, None, 0.3),
         )
         FD = F.compose(0.0, half + 2 * 5.5 + 0.3, 0.0)
         perpendicular_row(
@@ -465,6 +562,7 @@ def _lot_rows(
             turnover_per_h=turnover,
             occupancy=occ,
             head_curb=False,
+            **_row_kw(bg, None, 0.3),
         )
     x_end = max(n_a, n_b) * stall_w
     # Landscaped end islands with lamp posts, their curbs facing the aisle.
@@ -474,7 +572,23 @@ def _lot_rows(
         L.reflector(F, KIND_POLE, x_end + 1.5, y_mid, rng)
         L.curb(F, -0.6, side * (half + 0.3), -0.6, side * (half + 5.5))
         L.curb(F, x_end + 0.6, side * (half + 0.3), x_end + 0.6, side * (half + 5.5))
+    if bg:
+        _lay_backdrop(
+            L, FA, bg, bd_a, prefix + "C", n_a, stall_w, t_span=t_span, turnover_per_h=turnover
+        )
+        _lay_backdrop(
+            L, FB, bg, bd_b, prefix + "D", n_b, stall_w, t_span=t_span, turnover_per_h=turnover
+        )
+        for side in (-1, 1):
+            y_lo, y_hi = sorted((side * (half + 0.5), side * (half + 5.3)))
+            for x_lo, x_hi, x_pole in ((-3.2, -0.8, -1.5), (x_end + 0.8, x_end + 3.2, x_end + 1.5)):
+                lay_island(
+                    L, F, bg.rng, x_lo, x_hi, y_lo, y_hi, False, [(x_pole, side * (half + 2.75))]
+                )
     return x_end
+
+
+END_ZONE_PERIMETER = 0.6  # a lot's end zone backs onto a hedge, fence or wall more often than not
 
 
 def _bulb_uturn(b: PathBuilder, y_offset: float, radius: float, speed: float) -> None:
@@ -502,18 +616,34 @@ def build_lot(opt: SceneOptions) -> Scene:
     v2 = (opt.speed_mph or float(rng.uniform(5.0, 10.0))) * MPH
     L = _Layout()
     t0 = opt.start_utc
+    bg = Background.for_scene(opt.background, opt.seed, 2, street=False)
     # The time span only matters with turnover; a lot pass takes under 3 minutes.
-    x_end = _lot_rows(L, F, rng, opt, n_a, n_b, stall_w, occ, aisle_w, (t0, t0 + 600.0))
+    x_end = _lot_rows(L, F, rng, opt, n_a, n_b, stall_w, occ, aisle_w, (t0, t0 + 600.0), bg=bg)
     # The end zone's far curb and its lamp posts.
     L.curb(F, x_end + 21.0, -aisle_w, x_end + 21.0, aisle_w)
     L.reflector(F, KIND_POLE, x_end + 21.5, -4.0, rng)
     L.reflector(F, KIND_POLE, x_end + 21.5, 4.0, rng)
+    if bg and bg.rng.random() < END_ZONE_PERIMETER:
+        bd = draw_backdrop(bg.rng, occ)
+        kind = bd.reflector if bd.kind == "perimeter" else KIND_HEDGE
+        gap = float(bg.rng.uniform(*PERIMETER_GAP_M))
+        F_end = F.compose(x_end + 21.0, 0.0, np.pi / 2)
+        lay_perimeter(L, F_end, bg.rng, -(aisle_w / 2 + 6.0), aisle_w / 2 + 6.0, -gap, kind)
+        bg.note("end_zone", {"kind": int(kind), "gap_m": round(gap, 2)})
     lane = 0.9  # the probe keeps a little right of the aisle's centre
     sx, sy = F.xy(-25.0, -lane)
     b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), v1)
-    b.straight(25.0 + x_end + 4.0, v1)
-    _bulb_uturn(b, lane, 5.5, 2.2)
-    b.straight(25.0 + x_end + 4.0, v2)
+    passes = []
+    if opt.pass_style == "normal":
+        b.straight(25.0 + x_end + 4.0, v1)
+        _bulb_uturn(b, lane, 5.5, 2.2)
+        b.straight(25.0 + x_end + 4.0, v2)
+    else:
+        b.straight(20.0, v1)
+        passes.append(_lay_pass(b, 5.0 + x_end + 4.0, v1, opt, 21))
+        _bulb_uturn(b, lane, 5.5, 2.2)
+        passes.append(_lay_pass(b, 5.0 + x_end + 4.0, v2, opt, 22))
+        b.straight(20.0, v2)
     traj = build_trajectory(b, t0, rng, wander_m=opt.wander_m)
     # An oncoming car on the first pass, timed to meet the probe mid-aisle.
     if rng.random() < 0.5:
@@ -564,7 +694,155 @@ def build_lot(opt: SceneOptions) -> Scene:
             "occupancy": round(occ, 3),
             "back_rows": opt.back_rows,
             "speed_mph": [round(v1 / MPH, 2), round(v2 / MPH, 2)],
+            **({"pass": passes} if passes else {}),
+            **({"background": bg.summary()} if bg else {}),
         },
+        habits=bg.habits if bg else None,
+    )
+
+
+# ----------------------------------------------------------------------- angled
+
+# An angled lot off one-way aisles (US practice): stalls at 45-70 degrees to the aisle, 2.6-
+# 2.75 m wide across the cars' axis, their slanted sides as long as a 5.8 x 2.1 m design car
+# needs (agent.sim.rows.angled_side_m) and a little more; one-way aisles 13-18 ft.
+ANGLED_DEG = (45.0, 70.0)
+ANGLED_AISLE_M = (4.0, 5.5)
+ANGLED_SIDE_SLACK = (1.0, 1.05)
+
+
+def build_angled(opt: SceneOptions) -> Scene:
+    """An off-street lot of angled stalls (45-70 degrees, parallelograms in the map) on both
+    sides of a one-way aisle, 14-20 a row; the probe drives the aisle once at 5-10 mph."""
+    rng = np.random.default_rng([opt.seed, 5])
+    lat0, lon0 = 42.28075, -83.74330  # a downtown surface lot
+    proj = UtmProjection.for_point(lat0, lon0)
+    x0, y0 = proj.forward(lat0, lon0)
+    F = Frame(float(x0), float(y0), math.radians(23.0))
+    theta = float(rng.uniform(*ANGLED_DEG))
+    n_r = opt.stalls or int(rng.integers(14, 21))
+    n_l = opt.stalls or int(rng.integers(14, 21))
+    stall_w = float(rng.uniform(2.6, 2.75))
+    side_len = angled_side_m(theta) * float(rng.uniform(*ANGLED_SIDE_SLACK))
+    aisle_w = float(rng.uniform(*ANGLED_AISLE_M))
+    occ = opt.occupancy if opt.occupancy is not None else float(rng.uniform(0.55, 0.8))
+    speed = (opt.speed_mph or float(rng.uniform(5.0, 10.0))) * MPH
+    t0 = opt.start_utc
+    t_span = (t0, t0 + 600.0)
+    half = aisle_w / 2
+    t = math.radians(theta)
+    pitch = stall_w / math.sin(t)
+    depth = row_depth_m(side_len, theta)
+    shift = depth / math.tan(t)
+    bg = Background.for_scene(opt.background, opt.seed, 5, street=False)
+    bd_r = draw_backdrop(bg.rng, occ) if bg else None
+    bd_l = draw_backdrop(bg.rng, occ) if bg else None
+    L = _Layout()
+    # Both rows lean with the one-way traffic (+x): the right row at theta, the left one
+    # built from a frame turned round at 180 - theta (its R-/L-001 where the probe enters
+    # and leaves, as in the lot).
+    FR = F.compose(0.0, -half, 0.0)
+    nose_in_row(
+        L,
+        FR,
+        rng,
+        "R",
+        n_r,
+        stall_w,
+        choose_occupied(rng, n_r, occ),
+        stall_len=side_len,
+        t_span=t_span,
+        turnover_per_h=opt.turnover_per_h,
+        occupancy=occ,
+        theta_deg=theta,
+        **_row_kw(bg, bd_r),
+    )
+    x_l = n_l * pitch + shift
+    FL = F.compose(x_l, half, np.pi)
+    nose_in_row(
+        L,
+        FL,
+        rng,
+        "L",
+        n_l,
+        stall_w,
+        choose_occupied(rng, n_l, occ),
+        stall_len=side_len,
+        t_span=t_span,
+        turnover_per_h=opt.turnover_per_h,
+        occupancy=occ,
+        theta_deg=180.0 - theta,
+        **_row_kw(bg, bd_l),
+    )
+    x_end = max(n_r * pitch + shift, x_l)
+    # End islands with a light pole, curbs facing the aisle.
+    for side in (-1, 1):
+        y_mid = side * (half + depth / 2)
+        L.reflector(F, KIND_POLE, -1.8, y_mid, rng)
+        L.reflector(F, KIND_POLE, x_end + 1.8, y_mid, rng)
+        L.curb(F, -0.6, side * (half + 0.3), -0.6, side * (half + depth))
+        L.curb(F, x_end + 0.6, side * (half + 0.3), x_end + 0.6, side * (half + depth))
+    if bg:
+        _lay_backdrop(
+            L, FR, bg, bd_r, "RX", n_r, stall_w, theta, side_len, t_span, opt.turnover_per_h
+        )
+        _lay_backdrop(
+            L, FL, bg, bd_l, "LX", n_l, stall_w, 180.0 - theta, side_len, t_span, opt.turnover_per_h
+        )
+        for side in (-1, 1):
+            y_lo, y_hi = sorted((side * (half + 0.5), side * (half + depth - 0.3)))
+            for x_lo, x_hi, x_pole in ((-3.4, -0.8, -1.8), (x_end + 0.8, x_end + 3.4, x_end + 1.8)):
+                lay_island(
+                    L,
+                    F,
+                    bg.rng,
+                    x_lo,
+                    x_hi,
+                    y_lo,
+                    y_hi,
+                    False,
+                    [(x_pole, side * (half + depth / 2))],
+                )
+    lane = 0.0  # a one-way aisle is driven down its middle
+    sx, sy = F.xy(-25.0, lane)
+    b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), speed)
+    if opt.pass_style == "normal":
+        b.straight(25.0 + x_end + 20.0)
+        passes = {}
+    else:
+        b.straight(20.0)
+        passes = _lay_pass(b, 5.0 + x_end, speed, opt, 51)
+        b.straight(20.0)
+    traj = build_trajectory(b, t0, rng, wander_m=opt.wander_m)
+    # Sometimes someone walks along the aisle's edge while the probe is in the lot.
+    if rng.random() < 0.4:
+        fwd = bool(rng.random() < 0.5)
+        t_a = traj.t_start + float(rng.uniform(0.0, 15.0))
+        lx0 = -5.0 if fwd else x_end + 5.0
+        y_walk = float(rng.choice([-1, 1])) * (half - 0.5)
+        L.movers.append(_pedestrian(F, lx0, y_walk, fwd, x_end + 10.0, t_a, rng))
+    return Scene(
+        "angled",
+        _doc(build_angled),
+        proj,
+        L.stalls,
+        StaticObjects.from_rows(L.rows),
+        L.movers,
+        L.curbs_array(),
+        traj,
+        probe_vehicle(opt.vehicle_id),
+        {
+            "stalls_per_row": [n_r, n_l],
+            "angle_deg": round(theta, 2),
+            "stall_width_m": round(stall_w, 3),
+            "stall_side_m": round(side_len, 3),
+            "aisle_m": round(aisle_w, 3),
+            "occupancy": round(occ, 3),
+            "speed_mph": round(speed / MPH, 2),
+            **({"pass": passes} if passes else {}),
+            **({"background": bg.summary()} if bg else {}),
+        },
+        habits=bg.habits if bg else None,
     )
 
 
@@ -573,6 +851,9 @@ def build_lot(opt: SceneOptions) -> Scene:
 LANE_W = 3.3
 PARK_W = 2.4
 PROBE_LANE_Y = -LANE_W / 2 + 0.25  # drivers keep a little away from the parked cars
+# Where the pedestrians walk, behind the right and the left curb (their line, below, +-0.75 m).
+SIDEWALK_R_M = (1.45, 2.95)
+SIDEWALK_L_M = (1.35, 2.85)
 
 
 @dataclass
@@ -591,10 +872,12 @@ def _street_layout(
     occ: float,
     t_span: tuple[float, float],
     prefix: str = "",
+    bg: Background | None = None,
 ) -> _StreetInfo:
     """A two-way street along local +x, centreline y = 0, parallel parking on the right
     (south) side in groups between driveways, hydrant zones and a cross street with an
-    all-way stop; trees, poles and signs in the tree lawns; curbs as clutter lines."""
+    all-way stop; trees, poles and signs in the tree lawns; curbs as clutter lines; with
+    background the frontages behind both tree lawns and the place's parking habits."""
     curb_r = -(LANE_W + PARK_W)  # right curb line
     curb_l = LANE_W  # left curb (no parking on that side)
     stall_len = float(rng.uniform(6.1, 7.0))
@@ -603,8 +886,11 @@ def _street_layout(
     placed = 0
     gaps_r: list[tuple[float, float]] = []  # curb cuts on the right
     x_int = None
+    parked: list[tuple[Curbside, int]] = []
+    stall_group: list[int] = []
     while placed < n_stalls:
         size = min(int(rng.integers(3, 8)), n_stalls - placed)
+        group = len(set(stall_group))
         for _ in range(size):
             i = placed
             lx = np.array([x, x + stall_len, x + stall_len, x])
@@ -622,8 +908,25 @@ def _street_layout(
                 cx_l = x + stall_len / 2 + rng.uniform(-0.4, 0.4) * room
                 cy_l = curb_r + rng.uniform(0.12, 0.45) + width / 2
                 yaw = float(np.clip(rng.normal(0.0, np.radians(1.5)), -0.06, 0.06))
-                cx, cy = F.xy(cx_l, cy_l)
-                L.car(cx, cy, float(F.heading(yaw)), length, width, rcs, t_on, t_off, idx)
+                c = Curbside(
+                    i,
+                    group,
+                    x,
+                    stall_len,
+                    KIND_CAR,
+                    length,
+                    width,
+                    rcs,
+                    cx_l,
+                    cy_l,
+                    yaw,
+                    t_on,
+                    t_off,
+                )
+                if bg:
+                    curbside_habits(c, bg.habits, bg.rng, curb_r)
+                parked.append((c, idx))
+            stall_group.append(group)
             x += stall_len
             placed += 1
         if placed >= n_stalls:
@@ -645,6 +948,13 @@ def _street_layout(
         else:  # a signed no-parking stretch
             L.reflector(F, KIND_SIGN, x + 0.5, curb_r - 0.4, rng)
             x += float(rng.uniform(5.0, 10.0))
+    if bg:
+        settle_curbside([c for c, _ in parked], stall_group, bg.rng)
+    for c, idx in parked:
+        cx, cy = F.xy(c.cx, c.cy)
+        L.vehicle(
+            c.kind, cx, cy, float(F.heading(c.yaw)), c.length, c.width, c.rcs, c.t_on, c.t_off, idx
+        )
     length = x + 30.0
     if x_int is None:
         x_int = length + 20.0  # too few stalls for a cross street: it lies past the end
@@ -677,7 +987,31 @@ def _street_layout(
     # Stop signs on the near corners.
     L.reflector(F, KIND_SIGN, x_int - 7.0, curb_r - 0.4, rng)
     L.reflector(F, KIND_SIGN, x_int + 7.0, curb_l + 0.4, rng)
+    if bg:
+        # The frontages behind both tree lawns, clear of the sidewalks where the pedestrians
+        # walk (SIDEWALK_*: their line +-0.75 m) and broken at the curb cuts.
+        right = lay_frontage(
+            L, F, bg.rng, curb_r, -1.0, -20.0, length + 20.0, sorted(gaps_r), SIDEWALK_R_M
+        )
+        left = lay_frontage(
+            L,
+            F,
+            bg.rng,
+            curb_l,
+            1.0,
+            -20.0,
+            length + 20.0,
+            [(x_int - 6.0, x_int + 6.0)],
+            SIDEWALK_L_M,
+        )
+        bg.note("frontage_m", {"right": _rounded(right), "left": _rounded(left)})
+        kinds = [c.kind for c, _ in parked]
+        bg.note("vehicles", {str(k): kinds.count(k) for k in sorted(set(kinds))})
     return _StreetInfo(length, x_int, x_int - 7.5)
+
+
+def _rounded(d: dict) -> dict:
+    return {k: round(v, 1) for k, v in d.items()}
 
 
 def _street_traffic(
@@ -744,7 +1078,8 @@ def build_street(opt: SceneOptions) -> Scene:
     speed = (opt.speed_mph or float(rng.uniform(13.0, 20.0))) * MPH
     L = _Layout()
     t0 = opt.start_utc
-    info = _street_layout(L, F, rng, opt, n, occ, (t0, t0 + 600.0))
+    bg = Background.for_scene(opt.background, opt.seed, 3, street=True)
+    info = _street_layout(L, F, rng, opt, n, occ, (t0, t0 + 600.0), bg=bg)
     leader = rng.random() < 0.45
     follower = rng.random() < 0.45
     # The leader keeps the probe's motion tau seconds ahead plus a gap of centres: stopped,
@@ -803,7 +1138,10 @@ def build_street(opt: SceneOptions) -> Scene:
             "follower": follower,
             "crossing_traffic": crossing,
             "stop_s": round(dwell, 2),
+            "frame": [F.x0_m, F.y0_m, -17.0],
+            **({"background": bg.summary()} if bg else {}),
         },
+        habits=bg.habits if bg else None,
     )
 
 
@@ -825,7 +1163,9 @@ def build_long(opt: SceneOptions) -> Scene:
     n_street = opt.stalls or 40
     occ_s = opt.occupancy if opt.occupancy is not None else float(rng.uniform(0.55, 0.85))
     occ_l = opt.occupancy if opt.occupancy is not None else float(rng.uniform(0.60, 0.75))
-    info = _street_layout(L, F, rng, opt, n_street, occ_s, t_span)
+    bg_street = Background.for_scene(opt.background, opt.seed, 41, street=True)
+    bg_lot = Background.for_scene(opt.background, opt.seed, 42, street=False)
+    info = _street_layout(L, F, rng, opt, n_street, occ_s, t_span, bg=bg_street)
     Ls = info.length_m + 10.0  # the street straight from x = -10
     R = 9.0
     conn = 40.0
@@ -837,7 +1177,7 @@ def build_long(opt: SceneOptions) -> Scene:
     lot_lane = 0.9
     # Lot frame: local +x along the probe's westbound travel, aisle centre lot_lane left.
     F_lot = F.compose(Ls - 10.0 - lot_x_start, y_b - lot_lane, np.pi)
-    _lot_rows(L, F_lot, rng, opt, n_row, n_row, stall_w, occ_l, 7.3, t_span, prefix="L")
+    _lot_rows(L, F_lot, rng, opt, n_row, n_row, stall_w, occ_l, 7.3, t_span, prefix="L", bg=bg_lot)
     laps: list[tuple] = []
     sx, sy = F.xy(-10.0, PROBE_LANE_Y)
     b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), 6.0)
@@ -906,6 +1246,11 @@ def build_long(opt: SceneOptions) -> Scene:
             "duration_s": round(traj.t_end - traj.t_start, 1),
             "turnover_per_h": opt.turnover_per_h,
             "oncoming_per_min": per_min,
+            **(
+                {"background": {"street": bg_street.summary(), "lot": bg_lot.summary()}}
+                if bg_street and bg_lot
+                else {}
+            ),
         },
     )
 
@@ -913,6 +1258,7 @@ def build_long(opt: SceneOptions) -> Scene:
 SCENES: dict[str, Callable[[SceneOptions], Scene]] = {
     "pilot": build_pilot,
     "lot": build_lot,
+    "angled": build_angled,
     "street": build_street,
     "long": build_long,
 }
@@ -926,6 +1272,10 @@ def build_scene(name: str, opt: SceneOptions) -> Scene:
     if name not in SCENES:
         raise KeyError(name)
     scene = SCENES[name](opt)
+    # Which stall a vehicle over a line or past an end takes (agent.sim.stall_truth).
+    taken = settle_truth(scene.stalls, scene.objects)
+    if taken:
+        scene.params["stalls_taken_by_a_neighbour"] = [scene.stalls[k].id for k in taken]
     scene.params = {"scene": name, "options": asdict(opt), "resolved": scene.params}
     return scene
 
@@ -941,11 +1291,16 @@ def scene_from_parts(
     lat0: float = 42.2900,
     lon0: float = -83.7200,
     theta_deg: float = 0.0,
+    extended: list[tuple[int, float, float, float, float]] = (),
+    vehicles: list[tuple[int, float, float, float, float, float, float]] = (),
+    stalls: list[tuple[str, str, list[tuple[float, float]]]] = (),
 ) -> tuple[Scene, Frame]:
     """A hand-made scene in a local frame at (lat0, lon0) turned by theta: ``route(F)`` lays
     the probe's path, ``cars`` are (x, y, heading_rad, length, width) in the local frame,
-    ``reflectors`` (kind, x, y), ``movers(F, trajectory, rng)`` the traffic. For tests and
-    experiments; no stalls."""
+    ``reflectors`` (kind, x, y), ``extended`` hedges, walls and fences (kind, x0, y0, x1, y1)
+    along their centre lines, ``vehicles`` (kind, x, y, heading_rad, length, width, rcs),
+    ``stalls`` (id, kind, local corners), ``movers(F, trajectory, rng)`` the traffic. For
+    tests and experiments; the truth of the stalls follows agent.sim.stall_truth."""
     opt = opt or SceneOptions()
     rng = np.random.default_rng([opt.seed, 99])
     proj = UtmProjection.for_point(lat0, lon0)
@@ -957,6 +1312,14 @@ def scene_from_parts(
         L.car(wx, wy, float(F.heading(h)), length, width, 10.0)
     for kind, x, y in reflectors:
         L.reflector(F, kind, x, y, rng)
+    for kind, x0, y0, x1, y1 in extended:
+        L.extended(F, kind, x0, y0, x1, y1, rng)
+    for kind, x, y, h, length, width, rcs in vehicles:
+        wx, wy = F.xy(x, y)
+        L.vehicle(kind, wx, wy, float(F.heading(h)), length, width, rcs)
+    for sid, skind, corners in stalls:
+        cx, cy = F.xy([c[0] for c in corners], [c[1] for c in corners])
+        L.stalls.append(Stall(sid, skind, np.stack([cx, cy], -1)))
     for c in curbs:
         L.curb(F, *c)
     traj = build_trajectory(route(F), opt.start_utc, rng, wander_m=opt.wander_m)
@@ -966,7 +1329,7 @@ def scene_from_parts(
         name,
         name,
         proj,
-        [],
+        L.stalls,
         StaticObjects.from_rows(L.rows),
         L.movers,
         L.curbs_array(),
@@ -974,4 +1337,5 @@ def scene_from_parts(
         probe_vehicle(opt.vehicle_id),
         {"scene": name},
     )
+    settle_truth(scene.stalls, scene.objects)
     return scene, F

@@ -177,10 +177,10 @@ def simulate_spec(spec: TripSpec, out_dir: Path):
 
 
 def cars_from_scene(scene) -> CarTruth:
-    from agent.sim.world import KIND_CAR, rect_corners
+    from agent.sim.world import is_vehicle, rect_corners
 
     o = scene.objects
-    sel = np.flatnonzero((o.kind == KIND_CAR) & (o.stall >= 0))
+    sel = np.flatnonzero(is_vehicle(o.kind) & (o.stall >= 0))  # motorcycles, trucks too
     corners = rect_corners(
         o.cx_m[sel], o.cy_m[sel], o.heading_rad[sel], o.length_m[sel], o.width_m[sel]
     )
