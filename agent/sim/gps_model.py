@@ -4,7 +4,9 @@
   antenna offset from the centroid, turned by the heading), plus a slowly drifting bias
   (first-order Gauss-Markov, ~0.5-1.5 m rms per axis, correlation time tens of seconds:
   the multipath / atmosphere error a receiver's filter cannot remove) plus white noise
-  (~0.25 m).
+  (~0.25 m). ``bias_m`` instead holds the bias's size within a range (a receiver without
+  corrections among buildings: 2-3 m for the whole trip), its direction and size drifting
+  with the same correlation time.
 * Speed and course from the antenna's true velocity (Doppler: centimetres per second of
   noise), the course's noise growing as the speed falls; below ~0.5 m/s the course is
   meaningless: the receiver holds its last value, which drifts.
@@ -39,6 +41,9 @@ class GpsParams:
     talker: str = "GN"
     bias_sigma_m: tuple[float, float] = (0.5, 1.5)  # drawn per trip
     bias_tau_s: tuple[float, float] = (30.0, 90.0)
+    # A bias of this size (m, drawn per trip, kept within the range) instead of the
+    # per-axis Gauss-Markov of bias_sigma_m; None: the Gauss-Markov.
+    bias_m: tuple[float, float] | None = None
     white_sigma_m: float = 0.25
     speed_sigma_mps: float = 0.04
     latency_s: tuple[float, float] = (0.030, 0.080)
@@ -101,6 +106,23 @@ def _gauss_markov(rng, n: int, dt: float, sigma: float, tau: float) -> np.ndarra
     return out
 
 
+BIAS_SIZE_WANDER = 0.25  # the held bias's size wanders this share of its range, rms
+BIAS_TURN_RAD = 0.5  # and its direction this much, rms, over a correlation time
+
+
+def held_bias(
+    rng, n: int, dt: float, size_m: tuple[float, float], tau_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A bias whose size stays within ``size_m`` for the whole trip: the size starts at a
+    draw from the range and wanders inside it, the direction starts anywhere and turns, both
+    as Gauss-Markov processes of correlation time ``tau_s``."""
+    lo, hi = size_m
+    m0 = rng.uniform(lo, hi)
+    size = np.clip(m0 + _gauss_markov(rng, n, dt, BIAS_SIZE_WANDER * (hi - lo), tau_s), lo, hi)
+    phi = rng.uniform(0.0, 2 * math.pi) + _gauss_markov(rng, n, dt, BIAS_TURN_RAD, tau_s)
+    return size * np.cos(phi), size * np.sin(phi)
+
+
 def simulate_gps(
     traj,
     antenna_x_m: float,
@@ -123,10 +145,15 @@ def simulate_gps(
     # The antenna's velocity: the car's plus the yaw rate's sweep of the antenna's arm.
     vx = v * c - w * (s * antenna_x_m + c * antenna_y_m)
     vy = v * s + w * (c * antenna_x_m - s * antenna_y_m)
-    sig_b = rng.uniform(*P.bias_sigma_m)
-    tau = rng.uniform(*P.bias_tau_s)
-    ex = _gauss_markov(rng, n, dt, sig_b, tau) + rng.normal(0, P.white_sigma_m, n)
-    ey = _gauss_markov(rng, n, dt, sig_b, tau) + rng.normal(0, P.white_sigma_m, n)
+    if P.bias_m is None:
+        sig_b = rng.uniform(*P.bias_sigma_m)
+        tau = rng.uniform(*P.bias_tau_s)
+        ex = _gauss_markov(rng, n, dt, sig_b, tau) + rng.normal(0, P.white_sigma_m, n)
+        ey = _gauss_markov(rng, n, dt, sig_b, tau) + rng.normal(0, P.white_sigma_m, n)
+    else:
+        bx, by = held_bias(rng, n, dt, P.bias_m, rng.uniform(*P.bias_tau_s))
+        ex = bx + rng.normal(0, P.white_sigma_m, n)
+        ey = by + rng.normal(0, P.white_sigma_m, n)
     lon, lat = proj.inverse(ax + ex, ay + ey)
     conv = proj.convergence_deg(lat, lon)
     # Doppler speed: small noise, never negative.

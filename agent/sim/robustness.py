@@ -1,12 +1,15 @@
 """How the detector holds up where the simulator's defaults do not vary: other radar
 layouts, more radar noise, more clutter, a worse or slower GPS receiver.
 
-``python -m agent.sim.robustness [--variants a,b] [--seeds N] [--out DIR]`` simulates the
-lot and the street under each variant (the same scene seeds for every variant, so the rows
-differ only by the variant), replays them through the pipeline and prints Type I and
-Type II per variant and scene beside the defaults. The trips that an agent is judged on
-are written by other programs, with other mountings and other noise: this is where a
-change to the detector is checked against more than the simulator's own quirks.
+``python -m agent.sim.robustness [--variants a,b] [--seeds N] [--out DIR] [--no-background]``
+simulates the lot, the angled lot and the street under each variant (the same scene seeds
+for every variant, so the rows differ only by the variant), replays them through the
+pipeline and prints Type I and Type II per variant and scene beside the defaults. The
+scenes have their background (agent.sim.background: what stands behind and around real
+stalls) unless ``--no-background`` asks for the plain worlds, for comparison. The trips
+that an agent is judged on are written by other programs, with other mountings and other
+noise: this is where a change to the detector is checked against more than the
+simulator's own quirks.
 
 The variants, and why each is plausible:
 
@@ -16,6 +19,12 @@ The variants, and why each is plausible:
 - ``gps3m``: a poor receiver in a street of trees, bias 1.5-3 m rms per axis (the track
   can sit on the other side of the parked cars for a minute).
 - ``gps5hz``: a 5 Hz receiver (the tolerance for a pose grows with it).
+- ``gpsbias``: a receiver whose bias stays 2-3 m for the whole trip, drifting with a
+  50-70 s correlation time (no corrections, among buildings): the map is a stall or more
+  off from where the fixes put the car.
+- ``slow``: the stalls passed at 0.5-1 m/s (a driver searching row by row); off-street only.
+- ``creep``: 0.5-1 m/s with a stop of 3-10 s somewhere along the row and stretches at
+  0.15-0.35 m/s (waiting for a car to back out, reading the signs); off-street only.
 - ``corner4``: four corner radars at +-45 and +-135 degrees, 150 degree fields of view,
   30 m range: the most common production layout (blind-spot and cross-traffic radars).
 - ``side2``: two side radars only, 120 degrees, 15 m.
@@ -41,6 +50,8 @@ class Variant:
     radar: dict = field(default_factory=dict)  # RadarParams overrides
     gps: dict = field(default_factory=dict)  # GpsParams overrides
     sensors: tuple[SensorMount, ...] | None = None  # None: the probe's six
+    scene: dict = field(default_factory=dict)  # SceneOptions overrides
+    scenes: tuple[str, ...] | None = None  # only these scenes (None: all of SCENES)
 
 
 def _mounts(rows, fov_deg: float, range_m: float) -> tuple[SensorMount, ...]:
@@ -67,6 +78,10 @@ VARIANTS = {
         Variant("gps2m", gps=dict(bias_sigma_m=(1.0, 2.0), white_sigma_m=0.3)),
         Variant("gps3m", gps=dict(bias_sigma_m=(1.5, 3.0), white_sigma_m=0.4)),
         Variant("gps5hz", gps=dict(rate_hz=5.0)),
+        Variant("gpsbias", gps=dict(bias_m=(2.0, 3.0), bias_tau_s=(50.0, 70.0), white_sigma_m=0.3)),
+        # A street is not driven at walking pace for 400 m: its slow case is the stop sign.
+        Variant("slow", scene=dict(pass_style="slow"), scenes=("lot", "angled")),
+        Variant("creep", scene=dict(pass_style="creep"), scenes=("lot", "angled")),
         Variant(
             "corner4",
             sensors=_mounts(
@@ -85,10 +100,10 @@ VARIANTS = {
         ),
     )
 }
-SCENES = ("lot", "street")
+SCENES = ("lot", "angled", "street")
 
 
-def run_one(variant: str, scene: str, seed: int, out_dir: Path) -> Counts:
+def run_one(variant: str, scene: str, seed: int, out_dir: Path, background: bool = True) -> Counts:
     """Simulates one trip under the variant into ``out_dir``, replays and evaluates it:
     its stall counts as ``parkagent evaluate`` makes them."""
     from agent.evaluate import evaluate_messages
@@ -104,7 +119,7 @@ def run_one(variant: str, scene: str, seed: int, out_dir: Path) -> Counts:
     simulate_to_dir(
         scene,
         out_dir,
-        SceneOptions(seed=seed),
+        SceneOptions(seed=seed, background=background, **v.scene),
         radar=dataclasses.replace(RadarParams(), **v.radar),
         gps=dataclasses.replace(GpsParams(), **v.gps),
         sensors=v.sensors,
@@ -117,13 +132,13 @@ def run_one(variant: str, scene: str, seed: int, out_dir: Path) -> Counts:
     )
 
 
-def _job(args: tuple[str, str, int, str]) -> tuple[str, str, int, Counts]:
-    variant, scene, seed, root = args
+def _job(args: tuple[str, str, int, str, bool]) -> tuple[str, str, int, Counts]:
+    variant, scene, seed, root, background = args
     return (
         variant,
         scene,
         seed,
-        run_one(variant, scene, seed, Path(root) / f"{variant}-{scene}-{seed}"),
+        run_one(variant, scene, seed, Path(root) / f"{variant}-{scene}-{seed}", background),
     )
 
 
@@ -133,16 +148,23 @@ def run(
     root: Path,
     jobs: int = 1,
     progress: Callable[[str], None] | None = None,
+    background: bool = True,
 ) -> dict[tuple[str, str], Counts]:
     """(variant, scene) -> pooled counts over the seeds."""
     from agent.study.parallel import run_tasks
 
-    tasks = [(v, sc, s, str(root)) for v in variants for sc in SCENES for s in seeds]
+    tasks = [
+        (v, sc, s, str(root), background)
+        for v in variants
+        for sc in SCENES
+        if VARIANTS[v].scenes is None or sc in VARIANTS[v].scenes
+        for s in seeds
+    ]
     done = 0
 
     def on_done() -> None:  # results come in the tasks' order
         nonlocal done
-        v, sc, s, _ = tasks[done]
+        v, sc, s, _, _ = tasks[done]
         done += 1
         if progress:
             progress(f"[{done}/{len(tasks)}] {v} {sc} seed {s}")
@@ -174,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--out", type=Path, default=None, help="keep the trips here (default: a temp dir)"
     )
+    p.add_argument(
+        "--no-background",
+        action="store_true",
+        help="the scenes' plain worlds, without what stands behind the stalls (comparison only)",
+    )
     args = p.parse_args(argv)
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
@@ -183,8 +210,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="parkagent-robust-") as tmp:
         root = args.out or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        res = run(names, seeds, root, args.jobs, lambda s: print(s, file=sys.stderr, flush=True))
-    print(f"detector robustness: {len(seeds)} seeds per scene ({seeds[0]}-{seeds[-1]})")
+        res = run(
+            names,
+            seeds,
+            root,
+            args.jobs,
+            lambda s: print(s, file=sys.stderr, flush=True),
+            background=not args.no_background,
+        )
+    worlds = "plain worlds, no background" if args.no_background else "with background"
+    print(f"detector robustness: {len(seeds)} seeds per scene ({seeds[0]}-{seeds[-1]}), {worlds}")
     print("\n".join(format_table(res)))
     return 0
 
