@@ -17,7 +17,7 @@ from agent.sim.fleet import (
     passed_at,
     schedule,
 )
-from agent.sim.world import KIND_CAR
+from agent.sim.world import KIND_CAR, KIND_MOTORCYCLE, is_vehicle
 
 OPT = FleetOptions(seed=4, hours=2.0, cars=3, pass_interval_min=15.0)
 
@@ -25,7 +25,7 @@ OPT = FleetOptions(seed=4, hours=2.0, cars=3, pass_interval_min=15.0)
 def test_the_world_has_a_car_for_each_occupied_interval_inside_its_stall():
     w = build_world("lot", OPT)
     o = w.objects
-    cars = (o.kind == KIND_CAR) & (o.stall >= 0)
+    cars = is_vehicle(o.kind) & (o.stall >= 0)  # cars, long vehicles, motorcycles
     n_intervals = sum(len(st.occupied) for st in w.stalls)
     assert cars.sum() == n_intervals > len(w.stalls)  # cars come and go
     t0 = OPT.start_utc or 1715695200.0
@@ -48,6 +48,28 @@ def test_the_world_has_a_car_for_each_occupied_interval_inside_its_stall():
     share = np.mean([st.occupied_at(mid) for st in w.stalls])
     assert 0.4 < share < 0.95  # occupancy 0.7
     assert build_world("lot", OPT) is w  # built once per process
+
+
+def test_the_world_keeps_the_places_background_and_parks_its_vehicle_mix():
+    from dataclasses import replace
+
+    from agent.sim.world import EXTENDED_KINDS
+
+    w = build_world("lot", OPT)
+    o = w.objects
+    # This seed's lot: a wall behind one row, the next aisle's unmapped row behind the
+    # other; both stay for the hours, whatever arrives in the stalls.
+    unmapped = is_vehicle(o.kind) & (o.stall < 0)
+    assert unmapped.sum() >= 8 and np.all(o.t_on[unmapped] < -1e11)
+    assert np.isin(o.kind, EXTENDED_KINDS).sum() >= 8
+    arrivals = is_vehicle(o.kind) & (o.stall >= 0)
+    assert (o.kind[arrivals] == KIND_MOTORCYCLE).sum() >= 1
+    assert (o.kind[arrivals] == KIND_CAR).sum() > 0.8 * arrivals.sum()
+    plain = build_world("lot", replace(OPT, background=False))
+    po = plain.objects
+    assert not np.isin(po.kind, EXTENDED_KINDS).any()
+    assert not np.any(is_vehicle(po.kind) & (po.stall < 0))
+    assert set(po.kind[is_vehicle(po.kind)].tolist()) == {KIND_CAR}
 
 
 def test_schedule_is_poisson_per_place_and_by_the_fleet():

@@ -19,18 +19,24 @@ and the fused map is scored against the truth.
 - freshness: the age of each stall's last observation sampled every minute, and the map's
   accuracy at any moment by that age (the belief relaxing toward the prior).
 
-The world. Each place (the ``lot`` and ``street`` scenes of ``agent.sim.scenes``) is built
-once from the world seed with every stall holding a car (occupancy 1), which gives each
-stall a realistically parked car's pose. Each stall then gets hours of occupied intervals
-from the scenes' alternating renewal process (``occupancy_intervals``: the place's
-occupancy and turnover), and each interval a car of its own (drawn from the scenes' fleet
-mix, kept inside the stall), present only during its interval (the radar model honours
-t_on / t_off). A pass is the same scene built from the pass's own seed and start time,
-whose trajectory (speed, the driver's wander) and traffic (oncoming cars, pedestrians,
-a car ahead) are laid on the world's stalls and cars: the scene's route depends only on
-the frame and the row length, so it runs down the same aisle or street. The street's
-cross traffic is left out (it would cross the world's parked cars); the probe stops where
-the pass's own street had its stop sign.
+The world. Each place (the ``lot`` and ``street`` scenes of ``agent.sim.scenes``, with their
+background unless ``--no-background``) is built once from the world seed with every stall
+holding a vehicle (occupancy 1), which gives each stall a realistically parked car's pose
+(off centre, off angle). What is not parked in a mapped stall stays as it is: the hedges,
+walls, fences, bushes and poles, the cars of unmapped rows. Each stall then gets hours of
+occupied intervals from the scenes' alternating renewal process (``occupancy_intervals``:
+the place's occupancy and turnover), and each interval a vehicle of its own (drawn from the
+place's mix: cars, long vehicles, motorcycles; kept inside the stall; where the stall held a
+motorcycle or a long vehicle, square in its middle), present only during its interval (the
+radar model honours t_on / t_off). Cars over a line (which want a free neighbour, and the
+base world has none), long vehicles reaching into the next stall and cars past the head line
+are the single-trip scenes' only: an arrival here fits its own stall (the truth rule of
+agent.sim.stall_truth applies all the same). A pass is the same scene built from the pass's
+own seed and start time, whose trajectory (speed, the driver's wander) and traffic (oncoming
+cars, pedestrians, a car ahead) are laid on the world's stalls and cars: the scene's route
+depends only on the frame and the row length, so it runs down the same aisle or street. The
+street's cross traffic is left out (it would cross the world's parked cars); the probe stops
+where the pass's own street had its stop sign.
 
 Passes come at random (a Poisson process per place, ``--pass-interval`` minutes apart on
 average), each by one of ``--cars`` vehicles, whose seq counts up over its passes. The
@@ -73,6 +79,7 @@ class FleetOptions:
     calibration: Path | None = None  # use this file instead of calibrating
     jobs: int = 0  # 0: the CPU count
     work_dir: Path | None = None  # keeps calibration.json, fusion.sqlite, map.geojson
+    background: bool = True  # the places' background (agent.sim.background); off: compare
     start_utc: float | None = None
     sample_s: float = 60.0
 
@@ -111,24 +118,43 @@ def _default_t0() -> float:
 
 def build_world(place: str, opt: FleetOptions):
     """The place's scene with hours of arrivals and departures (module docstring)."""
-    from agent.sim.scenes import SceneOptions, build_scene, draw_car, occupancy_intervals
-    from agent.sim.world import KIND_CAR, StaticObjects
+    from agent.sim.scenes import SceneOptions, build_scene, occupancy_intervals
+    from agent.sim.stall_truth import settle_truth, stall_axes
+    from agent.sim.vehicles import CAR_CATALOG, VehicleMix, draw_parked
+    from agent.sim.world import KIND_CAR, StaticObjects, is_vehicle
 
-    key = (place, opt.seed, opt.hours, opt.turnover_per_h[place], opt.occupancy[place])
+    key = (
+        place,
+        opt.seed,
+        opt.hours,
+        opt.turnover_per_h[place],
+        opt.occupancy[place],
+        opt.background,
+    )
     if key in _WORLDS:
         return _WORLDS[key]
     t0 = opt.start_utc if opt.start_utc is not None else _default_t0()
     base = build_scene(
         place,
-        SceneOptions(seed=opt.seed, stalls=PLACES[place]["stalls"], occupancy=1.0, start_utc=t0),
+        SceneOptions(
+            seed=opt.seed,
+            stalls=PLACES[place]["stalls"],
+            occupancy=1.0,
+            start_utc=t0,
+            background=opt.background,
+        ),
     )
     rng = np.random.default_rng([opt.seed, 7001, list(PLACES).index(place)])
     occ = opt.occupancy[place]
+    mix = base.habits.mix if base.habits is not None else VehicleMix()
     span = (t0 - 3600.0, t0 + opt.hours * 3600.0 + 3600.0)
     objs = base.objects
-    keep = (objs.kind != KIND_CAR) | (objs.stall < 0)
+    # What stays: everything but the vehicles parked in the map's stalls (the background,
+    # the cars of unmapped rows); those are replaced by the hours of arrivals.
+    keep = ~is_vehicle(objs.kind) | (objs.stall < 0)
     rows = [tuple(float(c[i]) for c in _columns(objs)) for i in np.flatnonzero(keep)]
     car_of_stall = {int(objs.stall[i]): i for i in np.flatnonzero(~keep)}
+    longest_car = max(c[2][1] for c in CAR_CATALOG)
     stalls = []
     for si, st in enumerate(base.stalls):
         intervals = occupancy_intervals(
@@ -137,29 +163,38 @@ def build_world(place: str, opt: FleetOptions):
         st = replace(st, occupied=intervals)
         stalls.append(st)
         i = car_of_stall.get(si)
-        if i is None:
-            continue
-        cx, cy, h = float(objs.cx_m[i]), float(objs.cy_m[i]), float(objs.heading_rad[i])
+        if i is not None and objs.kind[i] == KIND_CAR and objs.length_m[i] <= longest_car:
+            # A plain car's pose (off centre, off angle, over a line) for every arrival.
+            cx, cy, h = float(objs.cx_m[i]), float(objs.cy_m[i]), float(objs.heading_rad[i])
+            base_l, base_w = float(objs.length_m[i]), float(objs.width_m[i])
+        else:
+            # The stall held a motorcycle, a long vehicle or none (a neighbour's reached in):
+            # its arrivals park square in its middle.
+            ctr, axis, _ = stall_axes(st.polygon_m)
+            cx, cy, h = float(ctr[0]), float(ctr[1]), float(np.arctan2(axis[1], axis[0]))
+            base_l, base_w = 0.0, 0.0
         half_l, half_w = _room(st.polygon_m, cx, cy, h)
-        half_l = max(half_l, objs.length_m[i] / 2)
-        half_w = max(half_w, objs.width_m[i] / 2)
+        half_l = max(half_l, base_l / 2)
+        half_w = max(half_w, base_w / 2)
         for t_on, t_off in intervals:
-            length, width, rcs = draw_car(rng)
+            v = draw_parked(rng, mix)
             rows.append(
                 (
                     cx,
                     cy,
                     h,
-                    min(length, 2 * half_l),
-                    min(width, 2 * half_w),
-                    float(KIND_CAR),
-                    rcs,
+                    min(v.length_m, 2 * half_l),
+                    min(v.width_m, 2 * half_w),
+                    float(v.kind),
+                    v.rcs_dbsm,
                     t_on,
                     t_off,
                     float(si),
                 )
             )
     world = replace(base, stalls=stalls, objects=StaticObjects.from_rows(rows))
+    # A car over a line takes its neighbour while it is there (agent.sim.stall_truth).
+    settle_truth(world.stalls, world.objects)
     _WORLDS[key] = world
     return world
 
@@ -201,6 +236,7 @@ def pass_scene(spec: PassSpec, opt: FleetOptions):
             stalls=PLACES[spec.place]["stalls"],
             start_utc=spec.t0,
             vehicle_id=spec.vehicle_id,
+            background=opt.background,
         ),
     )
     return replace(
@@ -295,7 +331,7 @@ def schedule(opt: FleetOptions) -> list[PassSpec]:
 # -------------------------------------------------------------------- calibration
 
 
-def _calibration_trip(args: tuple[str, int]) -> tuple[str, dict, dict]:
+def _calibration_trip(args: tuple[str, int, bool]) -> tuple[str, dict, dict]:
     """One independent trip of a place's scene (the scene's own random occupancy), evaluated
     against its truth: its counts per kind, and its segments' judgements per kind (for the
     share of misregistered segments and the rates per confidence bin)."""
@@ -309,11 +345,15 @@ def _calibration_trip(args: tuple[str, int]) -> tuple[str, dict, dict]:
     from agent.sim.trip import simulate_to_dir
     from agent.trip import find_trip
 
-    place, seed = args
+    place, seed, background = args
     with tempfile.TemporaryDirectory(prefix="parkagent-cal-") as tmp:
         # The scene's own random occupancy and speeds: calibration drives are ordinary
         # drives past places of the same kinds, with ground truth.
-        simulate_to_dir(place, tmp, SceneOptions(seed=seed, stalls=PLACES[place]["stalls"]))
+        simulate_to_dir(
+            place,
+            tmp,
+            SceneOptions(seed=seed, stalls=PLACES[place]["stalls"], background=background),
+        )
         files = find_trip(tmp)
         m = load_stall_map(files.map, SkipCounter())
         messages = replay_trip(files).messages
@@ -338,7 +378,7 @@ def calibrate(opt: FleetOptions, pool, work: Path):
     if opt.calibration is not None:
         return load_calibration(opt.calibration), opt.calibration
     jobs = [
-        (place, 900000 + opt.seed * 100 + k)
+        (place, 900000 + opt.seed * 100 + k, opt.background)
         for place in PLACES
         for k in range(opt.calibration_trips)
     ]
@@ -730,6 +770,11 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--jobs", type=int, default=0, help="parallel trips (default: CPU count)")
     p.add_argument("--sim-dir", metavar="DIR", help="keep calibration, database and map here")
+    p.add_argument(
+        "--no-background",
+        action="store_true",
+        help="the places' plain worlds, without what stands behind the stalls (comparison only)",
+    )
 
 
 def options_from_args(args) -> FleetOptions:
@@ -757,6 +802,7 @@ def options_from_args(args) -> FleetOptions:
         calibration=Path(cal) if cal else None,
         jobs=max(args.jobs, 0),
         work_dir=Path(args.sim_dir) if args.sim_dir else None,
+        background=not getattr(args, "no_background", False),
     )
 
 
