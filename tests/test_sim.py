@@ -531,3 +531,16 @@ def test_cli(tmp_path, capsys):
     assert len(truth["stalls"]) == 9 and sum(s["occupied"] for s in truth["stalls"]) == 4
     meta = json.loads((tmp_path / "p" / "simulation.json").read_text())
     assert meta["parameters"]["resolved"]["speed_mph"] == 6.0
+    assert meta["parameters"]["options"]["background"] is True  # the default
+    assert "background" in meta["parameters"]["resolved"]
+    plain = tmp_path / "plain"
+    args = ["pilot", "--out", str(plain), "--seed", "3", "--no-background", "--pass", "slow", "-q"]
+    assert cli.main(args) == 0
+    meta = json.loads((plain / "simulation.json").read_text())
+    assert meta["parameters"]["options"]["background"] is False
+    assert meta["parameters"]["options"]["pass_style"] == "slow"
+    assert "background" not in meta["parameters"]["resolved"]
+    assert 0.5 <= meta["parameters"]["resolved"]["pass"]["speed_mps"] <= 1.0
+    with pytest.raises(SystemExit) as e:  # argparse's own usage error
+        cli.main(["pilot", "--out", str(plain), "--pass", "fast"])
+    assert e.value.code == 2

@@ -387,3 +387,46 @@ def test_a_held_gps_bias_stays_two_to_three_metres_and_drifts_slowly():
     dx, dy = ex - x, ey - y
     turn = abs(math.atan2(dy[-1], dx[-1]) - math.atan2(dy[0], dx[0]))
     assert turn > 0.02  # it drifts over the trip
+
+
+@pytest.mark.parametrize("name", ["pilot", "lot", "angled", "street"])
+def test_the_probe_drives_through_no_body_and_no_two_parked_bodies_overlap(name):
+    from agent.sim.stall_truth import _in_rect
+
+    for seed in range(1, 11):  # seeds 8 and 10 once put a van in the aisle, a nose on a nose
+        sc = build_scene(name, SceneOptions(seed=seed))
+        o, tr = sc.objects, sc.trajectory
+        x, y, h, _, _ = tr.at(np.arange(tr.t_start, tr.t_end, 0.2))
+        u = np.linspace(-0.5, 0.5, 9)
+        pu = np.concatenate([u, u, np.full(9, 0.5), np.full(9, -0.5)]) * sc.ego_length_m
+        pv = np.concatenate([np.full(9, 0.5), np.full(9, -0.5), u, u]) * sc.ego_width_m
+        c, s = np.cos(h)[:, None], np.sin(h)[:, None]
+        px = (x[:, None] + c * pu - s * pv).ravel()
+        py = (y[:, None] + s * pu + c * pv).ravel()
+        near = np.flatnonzero(
+            np.min(np.hypot(o.cx_m[:, None] - x[None, :], o.cy_m[:, None] - y[None, :]), 1) < 8
+        )
+        assert near.size > 10
+        for i in near:
+            inside = _in_rect(
+                px, py, o.cx_m[i], o.cy_m[i], o.heading_rad[i], o.length_m[i], o.width_m[i]
+            )
+            assert not inside.any(), (seed, i)
+        v = np.flatnonzero(is_vehicle(o.kind))
+        corners = rect_corners(  # a little inside each body: touching is no overlap
+            o.cx_m[v], o.cy_m[v], o.heading_rad[v], o.length_m[v] * 0.96, o.width_m[v] * 0.9
+        )
+        for a, ca in zip(v, corners, strict=True):
+            for b in v[np.hypot(o.cx_m[v] - o.cx_m[a], o.cy_m[v] - o.cy_m[a]) < 7]:
+                if b == a or o.t_on[a] >= o.t_off[b] or o.t_on[b] >= o.t_off[a]:
+                    continue
+                hit = _in_rect(
+                    ca[:, 0],
+                    ca[:, 1],
+                    o.cx_m[b],
+                    o.cy_m[b],
+                    o.heading_rad[b],
+                    o.length_m[b],
+                    o.width_m[b],
+                )
+                assert not hit.any(), (seed, a, b)

@@ -105,8 +105,11 @@ class Backdrop:
 
     @property
     def head_room_m(self) -> float:
-        """How far a bumper may reach past the head line before touching what is there."""
-        return OPEN_HEAD_ROOM_M if self.kind == "open" else self.gap_m
+        """How far a bumper may reach past the head line before touching what is there (back
+        to back: half the gap, the other row's bumpers have the other half)."""
+        if self.kind == "open":
+            return OPEN_HEAD_ROOM_M
+        return self.gap_m / 2 if self.kind == "row" else self.gap_m
 
     @property
     def head_curb(self) -> bool:

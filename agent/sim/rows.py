@@ -45,6 +45,10 @@ NOSE_IN_PERPENDICULAR = 0.8  # most drivers pull into a perpendicular stall forw
 NOSE_IN_ANGLED = 0.97  # an angled stall off a one-way aisle is hardly ever backed into
 MOTORCYCLE_BACKED_IN = 0.7  # riders back in, to ride out forwards
 HEAD_CLEARANCE_M = 0.2  # what a driver leaves between the bumper and whatever is behind
+# How far a body may stand out into the aisle past the stalls' ends: a lot's 7.3 m two-way
+# aisle leaves ~1.8 m between the stall ends and a passing car's side; 0.4 m of that stay
+# for the passing driver's wander and nerve.
+AISLE_ROOM_M = 1.4
 
 
 @dataclass(frozen=True)
@@ -175,13 +179,16 @@ def nose_in_row(
     habits: Habits | None = None,
     rng_bg: np.random.Generator | None = None,
     head_room_m: float = 1.0,
+    aisle_room_m: float = AISLE_ROOM_M,
 ) -> list[Stall]:
     """A row of ``n`` stalls ``stall_w`` wide (across the cars' axis) in frame ``F``, the
     slanted sides ``stall_len`` long at ``theta_deg`` to the aisle (90: perpendicular).
     Occupied stalls get a vehicle pulled in to near the head; the head curb is a
     ground-clutter line. ``mapped``: the stalls go into the map (else only their vehicles
     are in the world). ``head_room_m``: the room behind the head line before the next thing
-    (a car's bumper goes no closer to it than HEAD_CLEARANCE_M). Returns the row's stalls."""
+    (a car's bumper goes no closer to it than HEAD_CLEARANCE_M); ``aisle_room_m``: how far
+    a body may reach into the aisle past the stalls' ends (a longer one is pulled further
+    in, past the head line if need be: traffic has to pass). Returns the row's stalls."""
     t = math.radians(theta_deg)
     sin_t, cos_t = math.sin(t), math.cos(t)
     depth = stall_len * sin_t
@@ -223,8 +230,14 @@ def nose_in_row(
         # first, so the centre line stops half the car's width times cos(t) earlier.
         s_nose = (depth - p.head_gap - 0.5 * p.width * abs(cos_t)) / sin_t
         s_c = s_nose - p.length / 2
+        # The rear's deepest corner lies half the width times |cos(t)| before its centre.
+        rear_corner = 0.5 * p.width * abs(cos_t)
         if p.short_m > 0:
-            s_c = -p.short_m / sin_t + p.length / 2
+            s_c = (-p.short_m + rear_corner) / sin_t + p.length / 2
+        s_rear = s_c - p.length / 2  # the rear face's centre, along the axis
+        out = -(s_rear * sin_t - rear_corner)  # how far it reaches into the aisle
+        if out > aisle_room_m:
+            s_c += (out - aisle_room_m) / sin_t
         cx_l = x0 + pitch / 2 + s_c * a[0] + p.lat * nrm[0]
         cy_l = s_c * a[1] + p.lat * nrm[1]
         h_l = math.atan2(a[1], a[0]) + p.yaw + (0.0 if p.nose_in else math.pi)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -52,6 +52,7 @@ from agent.sim.world import (
     KIND_FENCE,
     KIND_HEDGE,
     KIND_HYDRANT,
+    KIND_NAMES,
     KIND_PEDESTRIAN,
     KIND_POLE,
     KIND_SIGN,
@@ -236,7 +237,7 @@ def _lay_backdrop(
             mapped=bd.mapped,
             habits=bg.habits,
             rng_bg=rng,
-            head_room_m=bd.gap_m,
+            head_room_m=bd.head_room_m,
         )
     elif bd.kind == "perimeter":
         x0, x1 = min(0.0, shift) - 2.0, n * pitch + max(0.0, shift) + 2.0
@@ -361,7 +362,7 @@ def _pedestrian(
 
 def perpendicular_row(
     L: Layout, F: Frame, rng, prefix: str, n: int, stall_w: float, occupied, **kw
-):
+) -> list[Stall]:
     """A row of ``n`` perpendicular stalls (agent.sim.rows.nose_in_row at 90 degrees)."""
     return nose_in_row(L, F, rng, prefix, n, stall_w, occupied, **kw)
 
@@ -384,7 +385,8 @@ def build_pilot(opt: SceneOptions) -> Scene:
     speed = (opt.speed_mph or float(rng.uniform(5.0, 10.0))) * MPH
     clearance = 80 * 0.0254  # the paper's D: probe side to the stall ends
     bg = Background.for_scene(opt.background, opt.seed, 1, street=False)
-    backdrop = draw_backdrop(bg.rng, occ_frac) if bg else None
+    # The paper's map is its one row: a row parked back to back behind it is not in it.
+    backdrop = replace(draw_backdrop(bg.rng, occ_frac), mapped=False) if bg else None
     L = _Layout()
     perpendicular_row(L, F, rng, "P", n, stall_w, occupied, **_row_kw(bg, backdrop))
     for lx in (-1.4, n * stall_w + 1.4):  # lamp posts on the islands at the row's ends
@@ -514,7 +516,7 @@ def _lot_rows(
         t_span=t_span,
         turnover_per_h=turnover,
         occupancy=occ,
-        **_row_kw(bg, bd_a, 0.3 if forced else 1.0),
+        **_row_kw(bg, bd_a, 0.15 if forced else 1.0),
     )
     # Row B, seen from the same aisle: a row of the same kind turned by 180 degrees, its
     # local x running back along the aisle (B-001 is at the far end, numbered in the
@@ -531,7 +533,7 @@ def _lot_rows(
         t_span=t_span,
         turnover_per_h=turnover,
         occupancy=occ,
-        **_row_kw(bg, bd_b, 0.3 if forced else 1.0),
+        **_row_kw(bg, bd_b, 0.15 if forced else 1.0),
     )
     if forced:
         FC = F.compose(n_a * stall_w, -half - 2 * 5.5 - 0.3, np.pi)
@@ -547,7 +549,7 @@ def _lot_rows(
             turnover_per_h=turnover,
             occupancy=occ,
             head_curb=False,
-            **_row_kw(bg, None, 0.3),
+            **_row_kw(bg, None, 0.15),
         )
         FD = F.compose(0.0, half + 2 * 5.5 + 0.3, 0.0)
         perpendicular_row(
@@ -562,7 +564,7 @@ def _lot_rows(
             turnover_per_h=turnover,
             occupancy=occ,
             head_curb=False,
-            **_row_kw(bg, None, 0.3),
+            **_row_kw(bg, None, 0.15),
         )
     x_end = max(n_a, n_b) * stall_w
     # Landscaped end islands with lamp posts, their curbs facing the aisle.
@@ -629,7 +631,7 @@ def build_lot(opt: SceneOptions) -> Scene:
         gap = float(bg.rng.uniform(*PERIMETER_GAP_M))
         F_end = F.compose(x_end + 21.0, 0.0, np.pi / 2)
         lay_perimeter(L, F_end, bg.rng, -(aisle_w / 2 + 6.0), aisle_w / 2 + 6.0, -gap, kind)
-        bg.note("end_zone", {"kind": int(kind), "gap_m": round(gap, 2)})
+        bg.note("end_zone", {"kind": KIND_NAMES[kind], "gap_m": round(gap, 2)})
     lane = 0.9  # the probe keeps a little right of the aisle's centre
     sx, sy = F.xy(-25.0, -lane)
     b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), v1)
@@ -734,6 +736,9 @@ def build_angled(opt: SceneOptions) -> Scene:
     pitch = stall_w / math.sin(t)
     depth = row_depth_m(side_len, theta)
     shift = depth / math.tan(t)
+    # What may stand out into the one-way aisle past the stall ends: the probe drives its
+    # middle, with 0.4 m to spare for its wander.
+    aisle_room = half - PROBE_WIDTH_M / 2 - 0.4
     bg = Background.for_scene(opt.background, opt.seed, 5, street=False)
     bd_r = draw_backdrop(bg.rng, occ) if bg else None
     bd_l = draw_backdrop(bg.rng, occ) if bg else None
@@ -755,6 +760,7 @@ def build_angled(opt: SceneOptions) -> Scene:
         turnover_per_h=opt.turnover_per_h,
         occupancy=occ,
         theta_deg=theta,
+        aisle_room_m=aisle_room,
         **_row_kw(bg, bd_r),
     )
     x_l = n_l * pitch + shift
@@ -772,6 +778,7 @@ def build_angled(opt: SceneOptions) -> Scene:
         turnover_per_h=opt.turnover_per_h,
         occupancy=occ,
         theta_deg=180.0 - theta,
+        aisle_room_m=aisle_room,
         **_row_kw(bg, bd_l),
     )
     x_end = max(n_r * pitch + shift, x_l)

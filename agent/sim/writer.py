@@ -67,7 +67,9 @@ def write_map(path: Path, scene) -> None:
 
 def truth_doc(scene, passed: list[str]) -> dict:
     """interfaces.md section 7. A stall that changes during the trip gets its occupied
-    intervals (clipped to the trip) and, in "stalls", the state it had for most of it."""
+    intervals (clipped to the trip) and, in "stalls", the state it had for most of it.
+    Which stalls a vehicle occupies (a motorcycle; a car over a line; a van reaching into
+    the next stall) is agent.sim.stall_truth's rule, applied when the scene was built."""
     t0, t1 = scene.trajectory.t_start, scene.trajectory.t_end
     stalls, intervals = [], []
     for st in scene.stalls:
