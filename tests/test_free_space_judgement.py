@@ -8,8 +8,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
-
 from agent.cli.main import main
 
 DATA = Path(__file__).resolve().parent / "data" / "second-opinion"
@@ -38,11 +36,13 @@ def test_the_second_opinion_trips_meet_the_targets(capsys):
     assert n > 200 and right / n >= 0.95
 
 
-@pytest.mark.parametrize("seed", [21, 22])
-def test_our_lots_with_the_rows_behind_parked(tmp_path, capsys, seed):
-    trip = tmp_path / f"lot-{seed}"
-    assert main(["simulate", "lot", "--back-rows", "--seed", str(seed), "--out", str(trip),
-                 "--quiet"]) == 0  # fmt: skip
-    off = pooled(capsys, [str(trip)])["off-street"]
-    assert off["free"] >= 8
+def test_our_lots_with_the_rows_behind_parked(tmp_path, capsys):
+    trips = []
+    for seed in (21, 22):
+        trip = tmp_path / f"lot-{seed}"
+        assert main(["simulate", "lot", "--back-rows", "--seed", str(seed), "--out", str(trip),
+                     "--quiet"]) == 0  # fmt: skip
+        trips.append(str(trip))
+    off = pooled(capsys, trips)["off-street"]
+    assert off["free"] >= 20 and off["occupied"] >= 40
     assert off["type1"] <= 0.05 and off["type2"] <= 0.05

@@ -2,13 +2,14 @@
 seen through it, say about whether a car stands in it.
 
 A return says two things: something reflects here, and nothing reflected between the
-sensor and here. A parked car fills a known part of its stall (the body region: the
-middle of the stall across its width, from a little behind the front line to where the
-shortest car still reaches); a ray that crossed that region and ended beyond it (on the
-rear of a car in the row behind, a hedge, a wall) shows that no car stands there. A ray that
-ended on the stall's face band or inside the body region is what a parked car's bumper or
-flank gives. Mean-shift alone cannot tell the two apart: the returns of whatever stands
-behind an empty stall cluster like a car, and a cluster centre lands in the stall.
+sensor and here. A parked car's face (its bumper, or a parallel car's flank) stands
+somewhere between a little over the stall's front line and as deep as the shortest car
+pulled up to the head reaches (the face zone); a ray that crossed the deepest such line in
+the middle of the stall and ended well behind it (on the rear of a car in the row behind,
+a hedge, a wall) shows that no car stands there. A ray that ended in the face zone is what
+a parked car's face gives. Mean-shift alone cannot tell the two apart: the returns of
+whatever stands behind an empty stall cluster like a car, and a cluster centre lands in
+the stall.
 
 The object lists of these radars give one point per tracked object, not every ray, so
 absence says little per cycle: the evidence is counted over the rays that reached the
@@ -26,55 +27,68 @@ from scipy.spatial import cKDTree
 
 from agent.detect.stallframe import StallFrames
 
-# What a parked car fills for certain, in the stall's own frame (u across the front, from
-# its middle; v inward from the front line), and where its face returns lie. Two layouts:
-# "end-on" (perpendicular and angled: the short side faces the aisle) and "side-on"
-# (parallel: the long side faces the street).
+# Where a parked car's aisle-facing face can stand, in the stall's own frame (u across a
+# car's axis, from the stall's middle; v along it, inward from the front line): from a
+# little over the front line (a long car, a tail left in the aisle) to as deep as the
+# shortest car pulled up to the head reaches, whatever the stall's length (a long angled
+# stall leaves metres of it empty in front of a car pulled in). A ray that crossed that
+# depth in the middle of the stall and ended well behind it met no car's face. Two
+# layouts: "end-on" (perpendicular and angled: a car's end faces the aisle) and
+# "side-on" (parallel: its flank faces the street).
 
 
 @dataclass(frozen=True)
 class StallBands:
-    """Half width of the body region across the front (m), its depth range (m), and the
-    face band's depth range (m), for one layout."""
+    """One layout's bands: the face zone (hits), the pass band behind it, the inside."""
 
-    body_half_u_m: float
-    body_v0_m: float
-    body_v1_m: float
-    face_half_u_m: float  # at most, and ...
-    face_edge_m: float  # ... this far short of the stall's sides (a neighbour's spill)
+    # the face zone: across, at most face_half_u_m and face_edge_m short of the stall's
+    # sides (a neighbour's flank spills over the line); along, from face_v0_m (over the
+    # front line) to the deepest face: the stall's depth less the shortest car's extent
+    # along the axis plus how far one is pulled past the head, and never less than
+    # min_face_depth_m
+    face_half_u_m: float
+    face_edge_m: float
     face_v0_m: float
-    face_v1_m: float
-    # half the width of a typical car across its axis: how far its bumper's corners reach
+    car_min_extent_m: float
+    past_head_m: float
+    min_face_depth_m: float
+    # a pass: a ray across the middle (|u| <= pass_half_u_m) of the deepest face's line
+    # that ends more than pass_band_m behind it
+    pass_half_u_m: float
+    pass_band_m: float
+    # half a typical car's width across its axis: how far its bumper's corners reach
     car_half_width_m: float
     # the inside of the stall (where a car in it gives its returns) ends this far short of
     # its back: the next row's cars and overhangs stand there
     inner_back_m: float
 
 
-# End-on: cars 1.6-2.0 m wide, parked within ~0.35 m of the stall's middle, their aisle-side
-# end from 0.5 m over the front line (a long car, a nose over the kerb) to 1.0 m inside it;
-# the shortest (3.6 m) then still reaches 3.1 m deep.
+# End-on: cars 1.6-2.0 m wide within ~0.35 m of the stall's middle, 3.6-5.3 m long, their
+# aisle end from 1.2 m over the front line to the shortest pulled 0.5 m past the head.
 END_ON = StallBands(
-    body_half_u_m=0.5,
-    body_v0_m=1.0,
-    body_v1_m=3.1,
     face_half_u_m=1.0,
     face_edge_m=0.3,
     face_v0_m=-1.2,
-    face_v1_m=1.0,
+    car_min_extent_m=3.6,
+    past_head_m=0.5,
+    min_face_depth_m=1.0,
+    pass_half_u_m=0.5,
+    pass_band_m=0.5,
     car_half_width_m=0.9,
     inner_back_m=1.5,
 )
 # Side-on: cars 3.6-5.3 m long within a 6-7 m stall, their middle within ~0.8 m of the
-# stall's; the street-side flank 0.1-0.7 m inside the line, the car 1.6-2.0 m wide.
+# stall's; the street-side flank from 0.6 m over the line to the narrowest car (1.6 m)
+# 0.3 m over the kerb.
 SIDE_ON = StallBands(
-    body_half_u_m=1.0,
-    body_v0_m=0.7,
-    body_v1_m=1.6,
     face_half_u_m=2.0,
     face_edge_m=0.8,
     face_v0_m=-0.6,
-    face_v1_m=0.7,
+    car_min_extent_m=1.6,
+    past_head_m=0.3,
+    min_face_depth_m=0.7,
+    pass_half_u_m=1.0,
+    pass_band_m=0.5,
     car_half_width_m=0.9,
     # behind a parallel stall stand the kerb, a pole, a hedge: past its back line
     inner_back_m=0.2,
@@ -88,17 +102,6 @@ INNER_EDGE_M = 0.1
 # Where the exposure of a stall's face is sampled: a little inside its front line, where a
 # parked car's bumper or flank stands.
 FACE_SAMPLE_DEPTH_M = 0.5
-
-_BAND_FIELDS = (
-    "body_half_u_m",
-    "body_v0_m",
-    "body_v1_m",
-    "face_half_u_m",
-    "face_edge_m",
-    "face_v0_m",
-    "face_v1_m",
-    "inner_back_m",
-)
 
 
 @dataclass
@@ -114,8 +117,8 @@ class StallEvidence:
 
 @dataclass
 class RayCounts:
-    """Per stall: rays that ended on its face band or in its body region (hits), rays that
-    crossed its body region and ended beyond it (passes), and the spread of the returns
+    """Per stall: rays that ended in its face zone (hits), rays that crossed the deepest
+    line a car's face can stand on and ended well behind it (passes), and the spread of the returns
     inside it as the length of a face (m): what a parked car's bumper or flank spans,
     where a pole or a bollard is one spot (see ray_counts)."""
 
@@ -170,12 +173,10 @@ def ray_counts(
     u_o = np.einsum("ij,ij->i", do, across[k])
     v_o = np.einsum("ij,ij->i", do, stalls.inward[k])
     bu, bv0, bv1, fu, fv0, fv1, ib = bu[k], bv0[k], bv1[k], fu[k], fv0[k], fv1[k], ib[k]
-    in_body = (np.abs(u_p) <= bu) & (v_p >= bv0) & (v_p <= bv1)
-    in_face = (np.abs(u_p) <= fu) & (v_p >= fv0) & (v_p < fv1)
-    hit = in_body | in_face
+    hit = (np.abs(u_p) <= fu) & (v_p >= fv0) & (v_p <= fv1)
     # Liang-Barsky: the part [t0, t1] of the ray o + t (p - o), 0 <= t <= 1, inside the
-    # body rectangle; the ray passed through it when that part is not empty and ends
-    # before the return.
+    # pass band; the ray passed through it when that part is not empty and ends before
+    # the return.
     du, dv = u_p - u_o, v_p - v_o
     t0 = np.zeros(i.size)
     t1 = np.ones(i.size)
@@ -187,8 +188,8 @@ def ray_counts(
         outside = flat & ((o < lo) | (o > hi))
         t0 = np.maximum(t0, np.where(flat, -np.inf, np.minimum(ta, tb)))
         t1 = np.minimum(t1, np.where(outside, -np.inf, np.where(flat, np.inf, np.maximum(ta, tb))))
-    # Only a return behind the body region counts: one beside it, just past its corner,
-    # is as often the face of the car in this stall, placed with noise.
+    # Only a return behind the band counts: one beside it, just past its corner, is as
+    # often the face of the car in this stall, placed with noise.
     crossed = (t0 < t1) & (t1 < 1.0) & ~hit & (v_p > bv1)
     np.add.at(hits, k[hit], w[i[hit]])
     np.add.at(passes, k[crossed], w[i[crossed]])
@@ -247,22 +248,28 @@ def _spread(k, u, v, n: int, noise_sd_m: float) -> np.ndarray:
 
 
 def _bands(stalls: StallFrames) -> tuple[np.ndarray, ...]:
-    """Per stall: the body region's half width and depth range, the face band's half width
-    and depth range, in the stall's frame. An angled stall's front runs slanted across a
-    car's axis, so a car's bumper (square to its axis) sits deeper or shallower by the
-    slant over its half width: the face band widens by that, the body region narrows."""
+    """Per stall, in its frame: the pass band's half width and depth range, the face
+    zone's half width and depth range, and the inside's back margin. An angled stall's
+    front runs slanted across a car's axis, so a car's bumper (square to its axis) sits
+    deeper or shallower by the slant over its half width: the face zone reaches that much
+    further either way, and the pass band starts that much deeper."""
     end_on = stalls.width_m <= stalls.depth_m
     across = stalls.across
     ua = np.einsum("ij,ij->i", stalls.front_a - stalls.mid, across)
     va = np.einsum("ij,ij->i", stalls.front_a - stalls.mid, stalls.inward)
     slope = np.abs(va / np.where(np.abs(ua) > 1e-9, ua, np.inf))
-    out = []
-    for name in _BAND_FIELDS:
-        out.append(np.where(end_on, getattr(END_ON, name), getattr(SIDE_ON, name)))
-    bu, bv0, bv1, fu, fe, fv0, fv1, ib = out
-    fu = np.minimum(fu, 0.5 * stalls.width_m - fe)
-    lean = slope * np.where(end_on, END_ON.car_half_width_m, SIDE_ON.car_half_width_m)
-    return bu, bv0 + lean, np.maximum(bv1 - lean, bv0 + lean), fu, fv0 - lean, fv1 + lean, ib
+
+    def band(name: str) -> np.ndarray:
+        return np.where(end_on, getattr(END_ON, name), getattr(SIDE_ON, name))
+
+    lean = slope * band("car_half_width_m")
+    deepest = np.maximum(
+        stalls.depth_m - band("car_min_extent_m") + band("past_head_m"), band("min_face_depth_m")
+    )
+    fu = np.minimum(band("face_half_u_m"), 0.5 * stalls.width_m - band("face_edge_m"))
+    bv0 = deepest + lean
+    bv1 = bv0 + band("pass_band_m")
+    return band("pass_half_u_m"), bv0, bv1, fu, band("face_v0_m") - lean, bv0, band("inner_back_m")
 
 
 def face_exposure(

@@ -254,12 +254,7 @@ def register(ctx: SegmentContext) -> None:
         return
     rp = ctx.params.registration
     s_pt, l_pt, side_pt, clustered = ctx.s_pt, ctx.l_pt, ctx.side_pt, ctx.clustered
-    use = np.zeros(len(ctx.near_map), dtype=bool)
-    for side in SIDES:
-        m = clustered & (side_pt == side)
-        if m.any():
-            lo, hi = s_pt[m].min() - CLUSTER_REACH_M, s_pt[m].max() + CLUSTER_REACH_M
-            use |= (geo.side == side) & (geo.s1 >= lo) & (geo.s0 <= hi)
+    use = _stalls_by_clusters(ctx, geo)
     poses, frame, veh = ctx.poses, ctx.frame, ctx.active_vehicle
     ps_pose = np.maximum.accumulate(frame.project(poses.x_m, poses.y_m)[0])
     # The lateral bias first, roughly: it does not depend on the shift along the row, and
@@ -268,6 +263,16 @@ def register(ctx: SegmentContext) -> None:
     d_left0 = registration.register_lateral(
         s_pt[clustered], l_pt[clustered], geo, use, 0.0, rp.max_lateral_m, rp.inset_m
     )
+    # Where along the row a car's returns lie: at the depth of the row's faces (an angled
+    # row's cars pulled in deep stand further along the aisle than its stalls' fronts).
+    depths = {}
+    for side in SIDES:
+        on = geo.side == side
+        if on.any():
+            front = float(np.median(geo.front[on])) + side * d_left0
+            depths[side] = max(ctx.rows[side].face_m - front, 0.0)
+    ctx.geo = geo = stall_geometry(ctx.near_map, frame, depths)
+    use = _stalls_by_clusters(ctx, geo)
     poses_l = _moved_poses(poses, frame, ps_pose, 0.0, d_left0)
     # Only stalls the sensors saw whole: one at the edge of the view holds part of a car.
     depth = ctx.params.observe.depth_m
@@ -601,6 +606,17 @@ def _shift_stalls(stalls: StallMapUtm, frame: PathFrame, ks, kv) -> StallMapUtm:
     )
 
 
+def _stalls_by_clusters(ctx: SegmentContext, geo) -> np.ndarray:
+    """The stalls of each side within reach of that side's clusters along the path."""
+    use = np.zeros(len(ctx.near_map), dtype=bool)
+    for side in SIDES:
+        m = ctx.clustered & (ctx.side_pt == side)
+        if m.any():
+            lo, hi = ctx.s_pt[m].min() - CLUSTER_REACH_M, ctx.s_pt[m].max() + CLUSTER_REACH_M
+            use |= (geo.side == side) & (geo.s1 >= lo) & (geo.s0 <= hi)
+    return use
+
+
 def _registration_points(ctx: SegmentContext) -> np.ndarray:
     """What the registration compares with the stalls: the cars' faces. Past a row's end
     stand an island's lamp post and hedge, ~2.5 m behind the cars' fronts and often joined
@@ -723,7 +739,7 @@ class _Rays:
         # the sensor cycles: every (sensor, time) that gave a detection, once
         order = np.lexsort((pts.t, pts.sensor))
         st, tt = pts.sensor[order], pts.t[order]
-        first = np.concatenate([[True], (np.diff(st) != 0) | (np.diff(tt) != 0)])
+        first = np.concatenate([[True], (np.diff(st) != 0) | (np.diff(tt) != 0)])[: st.size]
         cyc = np.column_stack([st[first].astype(float), tt[first]])
         mounts = [
             (s.id, s.x_m, s.y_m, np.radians(s.yaw_deg), np.radians(s.fov_deg) / 2, s.range_m)

@@ -164,21 +164,38 @@ class StallGeometry:
         return self.s1 - self.s0
 
 
-def stall_geometry(stalls: StallMapUtm, frame: PathFrame) -> StallGeometry:
+def stall_geometry(
+    stalls: StallMapUtm, frame: PathFrame, face_depth_m: dict[int, float] | None = None
+) -> StallGeometry:
+    """The stalls in the path frame. Each one's extent along the row is where a car's
+    returns lie along it: its cross-section at the depth (behind its front, m, per side of
+    the path) where the row's faces are, ``face_depth_m`` (none given: its front). For a
+    rectangle that is its front; an angled stall's slanted sides carry a car pulled in
+    deep along the aisle by its depth over the slant's tangent, and its whole outline
+    reaches a pitch or more past its front, into its neighbours."""
     n = len(stalls)
     s0 = np.zeros(n)
     s1 = np.zeros(n)
-    if n:
-        # A stall's extent along the row is its front's (agent.detect.stallframe): an
-        # angled stall's slanted sides reach a pitch or more past it, into its neighbours.
-        sf = stall_frames(stalls, frame.project)
-        ends = np.concatenate([sf.front_a, sf.front_b])
-        s, _ = frame.project(ends[:, 0], ends[:, 1])
-        s0, s1 = np.minimum(s[:n], s[n:]), np.maximum(s[:n], s[n:])
     mids, _, _, depth = rectangle_fronts(stalls, frame.project)
     _, lf = frame.project(mids[:, 0], mids[:, 1])
     _, lc = frame.project(stalls.centers_m[:, 0], stalls.centers_m[:, 1])
     side = np.where(lc >= 0, 1, -1)
+    if n:
+        sf = stall_frames(stalls, frame.project)
+        back = sf.inward * sf.depth_m[:, None]
+        ends = np.concatenate([sf.front_a, sf.front_b, sf.front_a + back, sf.front_b + back])
+        s, l_ = frame.project(ends[:, 0], ends[:, 1])
+        s, dist = s.reshape(4, n), l_.reshape(4, n) * side
+        want = np.zeros(n)
+        if face_depth_m:
+            want = np.array([face_depth_m.get(int(sd), 0.0) for sd in side])
+        # along each side edge (front corner -> back corner), where it is that deep
+        cross = []
+        for f, b in ((0, 2), (1, 3)):
+            span = dist[b] - dist[f]
+            t = np.clip(want / np.where(np.abs(span) > 1e-9, span, np.inf), 0.0, 1.0)
+            cross.append(s[f] + t * (s[b] - s[f]))
+        s0, s1 = np.minimum(*cross), np.maximum(*cross)
     hidden = hidden_behind(stalls, frame, mids)
     # signed: a front the biased path has crossed is a little negative
     return StallGeometry(side, s0, s1, side * lf, depth, hidden)

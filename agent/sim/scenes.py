@@ -575,12 +575,13 @@ def _lot_rows(
         L.curb(F, -0.6, side * (half + 0.3), -0.6, side * (half + 5.5))
         L.curb(F, x_end + 0.6, side * (half + 0.3), x_end + 0.6, side * (half + 5.5))
     if bg:
-        _lay_backdrop(
-            L, FA, bg, bd_a, prefix + "C", n_a, stall_w, t_span=t_span, turnover_per_h=turnover
-        )
-        _lay_backdrop(
-            L, FB, bg, bd_b, prefix + "D", n_b, stall_w, t_span=t_span, turnover_per_h=turnover
-        )
+        # (the old --back-rows laid rows C and D itself: nothing more stands behind them)
+        for F_row, bd, name, n in ((FA, bd_a, "C", n_a), (FB, bd_b, "D", n_b)):
+            if bd is not None:
+                _lay_backdrop(
+                    L, F_row, bg, bd, prefix + name, n, stall_w, t_span=t_span,
+                    turnover_per_h=turnover,
+                )  # fmt: skip
         for side in (-1, 1):
             y_lo, y_hi = sorted((side * (half + 0.5), side * (half + 5.3)))
             for x_lo, x_hi, x_pole in ((-3.2, -0.8, -1.5), (x_end + 0.8, x_end + 3.2, x_end + 1.5)):
