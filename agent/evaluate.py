@@ -1,4 +1,4 @@
-"""Error rates against ground truth (interfaces.md section 8, the seed paper's Table I).
+"""Error rates against ground truth (docs/formats.md §8 (error rates), the seed paper's Table I).
 
 The null hypothesis is the stall's true state. Type I: occupied, judged available.
 Type II: free, judged not available. Coverage: stalls reported / stalls that passed
@@ -204,7 +204,7 @@ def to_json(ev: TripEval) -> dict:
 
 
 def passed_stalls(poses, vehicle, stall_map_utm) -> frozenset[str]:
-    """The stalls that passed through a sensor's field of view (interfaces.md section 8's
+    """The stalls that passed through a sensor's field of view (docs/formats.md §8 (error rates)'s
     denominator of coverage), from the trip's own poses, for truth files that do not list
     them: a stall counts when its centre or a corner lay inside some sensor's field of
     view and range at some pose. Pure geometry: no occlusion, no detections."""

@@ -1,4 +1,4 @@
-"""Occupancy messages (interfaces.md section 6): building them, and reading and writing
+"""Occupancy messages (docs/formats.md §6 (messages)): building them, and reading and writing
 them as a msgpack stream or JSON Lines."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The persistent seq counter: "seq counts up per vehicle and never repeats across
-restarts" (interfaces.md section 6).
+restarts" (docs/formats.md §6 (messages)).
 
 Write-ahead reservation. The state file ``<state_dir>/seq/<vehicle>.seq`` holds one
 number R: every seq below R may already have been handed out, none at or above it has.

@@ -1,4 +1,4 @@
-"""A trip directory (interfaces.md section 3): which file is which."""
+"""A trip directory (docs/formats.md §3 (trip directory)): which file is which."""
 
 from __future__ import annotations
 

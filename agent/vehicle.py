@@ -1,4 +1,5 @@
-"""The vehicle file (interfaces.md section 4): who the car is and where its sensors sit."""
+"""The vehicle file (docs/formats.md §4 (vehicle file)): who the car is and where its sensors
+sit."""
 
 from __future__ import annotations
 

@@ -5,15 +5,15 @@ Run `python dbc/generate_dbc.py` (writes the DBC beside this script) or
 `python dbc/generate_dbc.py OUT.dbc`. The DBC is checked in; this script is kept so that it can
 be regenerated instead of hand-edited.
 
-Layout as given in interfaces.md section 1 (which wins over every other source): classic CAN,
+Layout as given in docs/formats.md §1 (CAN protocol; it wins over every other source): classic CAN,
 11-bit ids, every signal big-endian (Motorola, `@0` with the DBC's Motorola start bit, i.e. the
 bit number of the signal's most significant bit) and unsigned. Each sensor id s in 0..7 shifts
 every message id by 0x10 * s, so one DBC carries all eight sensors as `<Name>_S<s>`.
 
-The messages that interfaces.md does not spell out (radar configuration and state, vehicle
+The messages that docs/formats.md does not spell out (radar configuration and state, vehicle
 inputs, version, cluster list, object warning) follow the layout of the ARS408 technical
 documentation as the public drivers decode it; cross-checked against the real recording in
-../shared/corpus/ars408/ where those messages occur (0x201, 0x300, 0x301, 0x700).
+tests/data/ars408/ where those messages occur (0x201, 0x300, 0x301, 0x700).
 """
 
 from __future__ import annotations
@@ -243,7 +243,7 @@ MESSAGES: tuple[Msg, ...] = (
         ),
         "Quality of one cluster.",
     ),
-    # --- object list (interfaces.md section 1) -------------------------------------------------
+    # --- object list (docs/formats.md §1, CAN protocol) ------------------------------------------
     Msg(
         "Obj_0_Status",
         0x60A,

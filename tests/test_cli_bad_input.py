@@ -1,5 +1,5 @@
 """Bad input through the real command line: a clear one-line message or a counted skip,
-never a traceback, and the rest of the trip still processed (interfaces.md section 9)."""
+never a traceback, and the rest of the trip still processed (docs/formats.md §9 (command line))."""
 
 import json
 import shutil

@@ -1,4 +1,4 @@
-"""The project's DBC against interfaces.md section 1 and the real ARS408 recording."""
+"""The project's DBC against docs/formats.md §1 (CAN protocol) and the real ARS408 recording."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ DATA = REPO / "tests" / "data"
 CORPUS_LOG = DATA / "ars408" / "candump.log"
 DBC = REPO / "dbc" / "conti_ars_srr.dbc"
 
-# interfaces.md section 1, copied by hand: name -> (start, length, scale, offset, min, max, unit)
+# docs/formats.md §1 (CAN protocol), copied by hand:
+# name -> (start, length, scale, offset, min, max, unit)
 SPEC = {
     (0x60A, "Obj_0_Status", 4): {
         "NofObjects": (7, 8, 1, 0, None, None, ""),
@@ -71,7 +72,7 @@ def test_generated_file_is_up_to_date():
 
 
 @pytest.mark.parametrize("sensor", range(8))
-def test_object_messages_follow_interfaces_md(db, sensor):
+def test_object_messages_follow_the_documented_layout(db, sensor):
     for (base, name, dlc), sigs in SPEC.items():
         m = db.get_message_by_name(f"{name}_S{sensor}")
         assert m.frame_id == base + 0x10 * sensor

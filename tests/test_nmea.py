@@ -1,4 +1,4 @@
-"""NMEA parser and log reader: the rules of interfaces.md section 2, case by case."""
+"""NMEA parser and log reader: the rules of docs/formats.md §2 (NMEA), case by case."""
 
 from __future__ import annotations
 

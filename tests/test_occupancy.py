@@ -21,7 +21,8 @@ VEHICLE = six_srr_vehicle()
 
 
 def errors(result, truth):
-    """(Type I, Type II, occupied observed, free observed) as interfaces.md 8 counts."""
+    """(Type I, Type II, occupied observed, free observed), counted as docs/formats.md §8
+    (error rates) counts them."""
     t1 = sum(1 for s in result.stalls if truth[s.id] and not s.occupied)
     t2 = sum(1 for s in result.stalls if not truth[s.id] and s.occupied)
     occ = sum(1 for s in result.stalls if truth[s.id])

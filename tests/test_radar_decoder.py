@@ -59,7 +59,7 @@ def _assert_same(a: Detections, b: Detections) -> None:
 
 
 def _by_hand(lines: list[str]):
-    """The recording decoded with plain bit arithmetic from interfaces.md section 1."""
+    """The recording decoded with plain bit arithmetic from docs/formats.md §1 (CAN protocol)."""
     cycles = []  # [t, nof, n_general]
     objects = []  # (t, ID, DistLong, DistLat, VrelLong, VrelLat, DynProp, RCS, cycle index)
     prob = {}  # (cycle index, ID) -> ProbOfExist class

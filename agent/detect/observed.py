@@ -1,8 +1,8 @@
 """What the sensors saw during a segment: which places lay inside some sensor's field of
 view and range while the probe passed.
 
-Only observed stalls are reported (interfaces.md 6): a stall no sensor looked at must not
-be called free. A stall counts as observed when the front of it that faces the aisle -
+Only observed stalls are reported (docs/formats.md §6 (messages)): a stall no sensor looked
+at must not be called free. A stall counts as observed when the front of it that faces the aisle -
 where a parked car's bumper or flank sits and where the radar's returns come from - was
 inside a sensor's wedge: three points across that front, ``observe_depth_m`` inside the
 stall, each seen at some time in the pass. A stall behind another row (a second row of

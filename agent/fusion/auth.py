@@ -1,6 +1,6 @@
 """Signed occupancy messages: HMAC-SHA256 under a per-vehicle key.
 
-Wire form. A signed message is the occupancy message (interfaces.md section 6) with one
+Wire form. A signed message is the occupancy message (docs/formats.md §6 (messages)) with one
 more field, ``"hmac"``: 64 lowercase hex digits, the HMAC-SHA256 under the vehicle's key
 of the message's *canonical msgpack* without the ``"hmac"`` field. Canonical msgpack:
 

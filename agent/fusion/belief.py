@@ -5,8 +5,8 @@ p(z | s, m) p(m | s), where the prior p(m | s) is the map after the earlier trip
 each stall's state m is occupied or free, and z is one judgement of a probe car's
 detector (``occupied`` in an occupancy message), so:
 
-- **Measurement.** p(z | m) comes from the detector's measured error rates (interfaces.md
-  section 8, the paper's Table I), kept per parking kind in a calibration file
+- **Measurement.** p(z | m) comes from the detector's measured error rates (docs/formats.md
+  §8 (error rates), the paper's Table I), kept per parking kind in a calibration file
   (``agent.fusion.calibration``), never constants here:
   P(judged free | occupied) = Type I rate (``type1``),
   P(judged occupied | free) = Type II rate (``type2``). The update is

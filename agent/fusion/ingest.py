@@ -2,12 +2,13 @@
 
 Every message, whatever carried it, goes through ``Ingestor.submit`` and gets one verdict:
 
-- ``malformed``: not one msgpack map, or not an occupancy message (interfaces.md section
-  6: schema, vehicle_id, seq, segment times, stall judgements) — the reason is counted too;
+- ``malformed``: not one msgpack map, or not an occupancy message (docs/formats.md
+  §6 (messages): schema, vehicle_id, seq, segment times, stall judgements) — the reason is
+  counted too;
 - ``unknown_vehicle``: its vehicle_id has no key in the key file;
 - ``forged``: no ``hmac`` or a wrong one (``agent.fusion.auth``);
 - ``replayed``: a report with this (vehicle_id, seq) is stored already (seq counts up per
-  vehicle and never repeats, interfaces.md section 6, so a second one is a replay, or the
+  vehicle and never repeats, docs/formats.md §6 (messages), so a second one is a replay, or the
   same message once over the air and once from the spool);
 - ``accepted``: stored, and its stall judgements fused into the beliefs.
 

@@ -1,4 +1,5 @@
-"""Host receive time -> GPS time ("GPS as the clock", interfaces.md sections 2 and 4).
+"""Host receive time -> GPS time ("GPS as the clock", docs/formats.md §2 (NMEA) and §4
+(vehicle file)).
 
 The GPS fix's own time (``t_utc``, from the sentence) is the time base of the trip: it is
 what the poses are stamped with. Radar frames only carry the host's receive time, and so

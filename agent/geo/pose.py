@@ -1,6 +1,6 @@
 """GPS fixes -> the vehicle's pose on the GPS clock, and interpolation at detection times.
 
-A pose is the vehicle's *reference point* (its centroid, interfaces.md section 4) in the
+A pose is the vehicle's *reference point* (its centroid, docs/formats.md §4 (vehicle file)) in the
 trip's UTM plane, with the heading counter-clockwise from grid east, unwrapped (continuous
 across +-pi, so that linear interpolation between two poses never spins the wrong way).
 

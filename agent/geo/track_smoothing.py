@@ -1,9 +1,9 @@
 """The probe's track within a segment: the receiver's velocity integrated, held to its fixes
 over a window. Pure.
 
-A consumer receiver's fix carries two errors (interfaces.md's receivers, and the simulator's
-model of them): white noise of a few decimetres from one fix to the next, and a bias of a
-metre or more that drifts with a correlation time of about a minute. Its Doppler velocity
+A consumer receiver's fix carries two errors (the receivers of tests/data/gpsd-nmea, and the
+simulator's model of them): white noise of a few decimetres from one fix to the next, and a
+bias of a metre or more that drifts with a correlation time of about a minute. Its Doppler velocity
 is far better: a few cm/s. Every detection is placed from the pose at its time, so the
 fix-to-fix noise scatters a parked car's returns by the same decimetres, and the drift
 smears them along the row by as much as the bias moves while the car is in view: 3 s at

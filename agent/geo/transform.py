@@ -1,4 +1,4 @@
-"""Sensor frame -> vehicle frame -> UTM (interfaces.md section 4).
+"""Sensor frame -> vehicle frame -> UTM (docs/formats.md §4 (vehicle file)).
 
 The seed paper writes the global position of a detection as ``|z*| (cos(phi + theta),
 sin(phi + theta))``: that rotates the detection by the heading but never adds the

@@ -1,4 +1,4 @@
-"""NMEA 0183 lines -> valid GPS fixes (interfaces.md section 2).
+"""NMEA 0183 lines -> valid GPS fixes (docs/formats.md §2 (NMEA)).
 
 One ``Fixes`` row per epoch (one UTC time of day): the RMC of the epoch gives position,
 speed, course, date and status; the GGA of the same epoch gives the fix quality and HDOP

@@ -1,4 +1,4 @@
-"""Reading an NMEA log file (``gps.nmea``, interfaces.md section 2).
+"""Reading an NMEA log file (``gps.nmea``, docs/formats.md §2 (NMEA)).
 
 The file is read as bytes and decoded line by line: a receiver that prints a byte of
 line noise (or a log cut mid-write) must cost one line, not the trip. A line that is not

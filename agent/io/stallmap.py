@@ -1,4 +1,4 @@
-"""The parking-space map (interfaces.md section 5): GeoJSON in, GeoJSON out.
+"""The parking-space map (docs/formats.md §5 (stall map)): GeoJSON in, GeoJSON out.
 
 A FeatureCollection of Polygon features in WGS84 (lon, lat), one a stall, with properties
 ``id`` (a unique string) and ``kind`` (perpendicular, parallel, angled). OpenStreetMap

@@ -1,4 +1,4 @@
-"""Ground truth (interfaces.md section 7): reading truth.json."""
+"""Ground truth (docs/formats.md §7 (truth)): reading truth.json."""
 
 from __future__ import annotations
 

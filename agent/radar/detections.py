@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-# DynProp values of the Continental object list (interfaces.md section 1).
+# DynProp values of the Continental object list (docs/formats.md §1 (CAN protocol)).
 DYNPROP_MOVING = 0
 DYNPROP_STATIONARY = 1
 DYNPROP_ONCOMING = 2

@@ -1,10 +1,10 @@
 """Radar profiles: which CAN messages carry the object list, and how to read (and write) them.
 
-A profile is chosen by the vehicle file's ``[radar]`` table (interfaces.md section 4). Every key
+A profile is chosen by the vehicle file's ``[radar]`` table (docs/formats.md §4). Every key
 of that table other than ``profile``, ``dbc`` and ``sensors`` is a profile option.
 
 Profile ``conti-ars-srr`` (the default)
-    The Continental ARS408-21 / ARS404 / SRR308-21 object list of interfaces.md section 1,
+    The Continental ARS408-21 / ARS404 / SRR308-21 object list of docs/formats.md §1,
     read with the project's own DBC (``dbc/conti_ars_srr.dbc``) unless ``dbc`` names another
     one. In another DBC the messages may be named ``Obj_0_Status_S<s>`` (one per sensor) or
     ``Obj_0_Status`` (sensor 0; sensor s at id + 0x10 * s), and the signals ``NofObjects`` or

@@ -1,6 +1,6 @@
 """The radar CAN bus of the probe: the object lists and the other traffic as timed frames.
 
-What a candump of a real ARS/SRR bus shows (compare ../shared/corpus/ars408/candump.log):
+What a candump of a real ARS/SRR bus shows (compare tests/data/ars408/candump.log):
 
 * per sensor cycle, Obj_0_Status, then one Obj_1_General per object (nearest first), then
   the Obj_2_Quality frames, then the Obj_3_Extended frames (when enabled), sent ~1 ms after

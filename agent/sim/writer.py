@@ -1,4 +1,4 @@
-"""Writes a simulated trip directory (interfaces.md section 3) and nothing else.
+"""Writes a simulated trip directory (docs/formats.md §3 (trip directory)) and nothing else.
 
 radar.log (candump -L), gps.nmea (host-time prefixed lines), vehicle.toml, map.geojson,
 truth.json (with the "passed" extension), and simulation.json: how the trip was made (the
@@ -66,7 +66,7 @@ def write_map(path: Path, scene) -> None:
 
 
 def truth_doc(scene, passed: list[str]) -> dict:
-    """interfaces.md section 7. A stall that changes during the trip gets its occupied
+    """docs/formats.md §7 (truth). A stall that changes during the trip gets its occupied
     intervals (clipped to the trip) and, in "stalls", the state it had for most of it."""
     t0, t1 = scene.trajectory.t_start, scene.trajectory.t_end
     stalls, intervals = [], []
