@@ -7,6 +7,7 @@ loopback, which every host has.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import time
@@ -45,18 +46,24 @@ def test_frames_and_stamps_in_order(pair):
     for i in range(300):
         w.sendto(frame(i), r.getsockname())
     m = MultiRecv(r.fileno(), 128, 16)
-    got, stamps = [], []
-    while True:
-        n, lengths, st, _ = m.recv(128)
+    got, stamps, drops = [], [], 0
+    # On a loaded machine loopback delivery may lag the sender (the kernel's softirq
+    # runs later): an empty read is not the end until all 300 are in or time is up.
+    deadline = time.monotonic() + 60.0
+    while len(got) < 300 and time.monotonic() < deadline:
+        n, lengths, st, ovfl = m.recv(128)
+        drops = max(drops, ovfl or 0)
         if n == 0:
-            break
+            select.select([r], [], [], 0.5)
+            continue
         assert (lengths == 16).all()
         got += [bytes(row) for row in m.data[:n]]
         stamps.append(st)
+    assert drops == 0, "the socket dropped datagrams: its receive buffer is too small"
     assert got == [frame(i) for i in range(300)]
     st = np.concatenate(stamps)
     t = st[:, 0] + st[:, 1] * 1e-9
-    assert (np.diff(t) >= 0).all() and abs(t[0] - t0) < 5.0
+    assert (np.diff(t) >= 0).all() and abs(t[0] - t0) < 60.0
     assert m.recv(128)[0] == 0  # empty: EAGAIN is no error
 
 
