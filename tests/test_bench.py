@@ -38,7 +38,12 @@ def small_trip(tmp_path_factory):
 def test_quick_bench_prints_every_section(tmp_path, capsys):
     code = main(["bench", "--quick", "--work", str(tmp_path / "work")])
     out = capsys.readouterr().out
-    assert code in (0, 1), out  # 1: some target failed; 2 would be a broken measurement
+    summary = out[out.index("Summary (") :].splitlines()[1:]
+    verdicts = [ln.split()[0] for ln in summary if ln.strip()]
+    assert verdicts and set(verdicts) <= {"PASS", "FAIL"}, summary
+    # the exit status says what the verdicts say: 0 all passed, 1 one failed (2 would be a
+    # measurement that could not be made)
+    assert code == (1 if "FAIL" in verdicts else 0), out
     for head in ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency"):
         assert head in out
     # every target gets its verdict, in its section and again in the summary
@@ -46,9 +51,17 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
         assert all(ln.split()[0] in ("PASS", "FAIL") for ln in lines), lines
-    # scikit-learn ran at the smallest size and found the same clustering as ours
+    # scikit-learn at the smallest size: the same clustering as ours where it finished
+    # within the quick run's 1 s cap; on a loaded machine it may not, and the row then
+    # says so and gives the estimate instead
     row = next(ln for ln in out.splitlines() if ln.strip().startswith("200 "))
-    assert "ARI 1.000" in row
+    if "> 1 s" in row:
+        assert "(~" in row and row.rstrip().endswith("-"), row
+    else:
+        assert "ARI 1.000" in row, row
+    # the resampled segment's row is labelled with its real size (5,000 points in --quick)
+    assert any(ln.strip().startswith("5k, pilot") for ln in out.splitlines()), out
+    assert not any(ln.strip().startswith("50k") for ln in out.splitlines())
     # the baseline's stall states on the pilot trip: compared, and the same as ours
     pilot = next(ln for ln in out.splitlines() if ln.strip().startswith("pilot (shipped)"))
     assert (

@@ -387,17 +387,18 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         # the resampled segments one by one: a slow pass's (thinned) and one at speed
         label = labels.get(trip, trip)
         sel = [x for x in samples if x["reason"] == "densified" and x.get("trip") == trip]
-        row(f"50k, {label}"[:16], sel)
+        # labelled with the size it was resampled to (5,000 in a quick run, not "50k")
+        row(f"{n_max // 1000}k, {label}"[:16], sel)
     w = latency.summarize(samples)
     c = latency.summarize(samples, key="cpu_s")
     if w["n"]:
-        row("all <= 50,000", samples)
+        row(f"all <= {n_max:,}", samples)
         rep.line(
             f"    ({w['n']} messages from segments of {w['points_min']:,} to "
             f"{w['points_max']:,} points)"
         )
     rep.target(
-        "latency p95 <= 200 ms, segments up to 50,000 points (worker CPU time)",
+        f"latency p95 <= 200 ms, segments up to {n_max:,} points (worker CPU time)",
         c.get("pass"),
         f"p95 {_fmt_s(c.get('p95_s'))} CPU, {_fmt_s(w.get('p95_s'))} wall; "
         f"p50 {_fmt_s(c.get('p50_s'))} CPU",
