@@ -297,9 +297,12 @@ class Pipeline:
         seq_start: int = 1,
         projection: UtmProjection | None = None,
         keep_results: bool = False,
+        seq_source: Callable[[], int] | None = None,
     ):
         self.front = FrontEnd(vehicle, projection, segmenter_params)
-        self.processor = SegmentProcessor(vehicle, stall_map, detect_params, seq_start)
+        self.processor = SegmentProcessor(
+            vehicle, stall_map, detect_params, seq_start, seq_source=seq_source
+        )
         self.emit = emit
         self.keep_results = keep_results
         self.results: list[tuple[Segment, object, dict]] = []

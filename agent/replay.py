@@ -43,7 +43,10 @@ def replay_trip(
     seq_start: int = 1,
     detect_params=None,
     fast_can: bool = True,
+    seq_source: Callable[[], int] | None = None,
 ) -> ReplayResult:
+    """``seq_source``: where each message's seq comes from (a durable
+    agent.state.SeqCounter for signed replays); by default seq counts from ``seq_start``."""
     skips = SkipCounter()
     vehicle = vehicle or load_vehicle(trip.vehicle)
     stall_map = load_stall_map(trip.map, skips) if trip.map is not None else None
@@ -55,6 +58,7 @@ def replay_trip(
         emit=emit,
         keep_results=keep_results,
         seq_start=seq_start,
+        seq_source=seq_source,
     )
     key = fixes_time_key(fixes) if len(fixes) else None
     if key is not None and np.any(np.diff(key) < 0):

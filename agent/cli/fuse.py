@@ -107,9 +107,10 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--map-time",
         choices=("now", "latest"),
-        default="now",
-        help="the time the map is predicted to: the clock, or the newest "
-        "observation (for replayed old data)",
+        default=None,
+        help="the time the map is predicted to: the clock ('now', the default of the "
+        "service), or the newest observation ('latest', the default of --once, for trips "
+        "recorded earlier)",
     )
     p.add_argument(
         "--once",
@@ -177,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
         geojson_interval_s=max(args.geojson_interval, 0.1),
         spool_interval_s=max(args.spool_interval, 0.05),
         max_future_s=None if args.max_future < 0 else args.max_future,
-        map_time=args.map_time,
+        map_time=args.map_time or ("latest" if args.once else "now"),
     )
     with FusionService(cfg) as svc:
         n = svc.run(once=args.once, ready_out=sys.stdout)
@@ -188,7 +189,33 @@ def run(args: argparse.Namespace) -> int:
                 f"malformed, {st['forged']} forged, {st['replayed']} replayed, "
                 f"{st['unknown_vehicle']} from unknown vehicles (totals in {cfg.db})"
             )
+            _say_map_time(svc.map_doc(), cfg.map_time)
     return 0
+
+
+# A belief this close to its prior carries nothing of the observations any more.
+AT_PRIOR = 0.005
+
+
+def _say_map_time(doc: dict, map_time: str) -> None:
+    """Which time the map was predicted to, and a warning when that time is so long after
+    the observations that every stall has decayed back to its prior (the map then says
+    nothing the trips saw)."""
+    from agent.fusion.geojson import iso_utc
+
+    seen = [f["properties"] for f in doc["features"] if f["properties"]["last_seen"]]
+    if not seen:
+        return
+    newest = max(p["last_seen"] for p in seen)
+    print(f"map predicted to {doc['t_utc']} ({map_time}); newest observation {iso_utc(newest)}")
+    if all(abs(p["p_occupied"] - p["prior"]) < AT_PRIOR for p in seen):
+        age_h = (doc["t"] - newest) / 3600.0
+        print(
+            f"parkagent fuse: warning: all {len(seen)} observed stalls have decayed to their "
+            f"prior: the map's time is {age_h:,.1f} h after the newest observation"
+            + ("; --map-time latest predicts it to that observation" if map_time == "now" else ""),
+            file=sys.stderr,
+        )
 
 
 def _add_key(args: argparse.Namespace) -> int:

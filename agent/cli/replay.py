@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -34,6 +36,20 @@ def add_parser(sub) -> None:
     p.add_argument("--map", metavar="FILE", help="stall map instead of the trip's")
     p.add_argument("--radar", metavar="FILE", help="radar log instead of the trip's")
     p.add_argument("--gps", metavar="FILE", help="NMEA log instead of the trip's")
+    p.add_argument(
+        "--key",
+        metavar="FILE",
+        help="sign every message with the vehicle's HMAC-SHA256 key from this key file "
+        "(`parkagent fuse --keys FILE --add-key ID` makes one), as the live agent does; seq "
+        "then continues from the vehicle's seq state, so that `parkagent fuse` accepts the "
+        "messages of every run",
+    )
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        help="where --key keeps each vehicle's seq state (default $XDG_STATE_HOME/parkagent "
+        "or ~/.local/state/parkagent)",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no per-segment summary")
     p.set_defaults(func=run)
 
@@ -57,10 +73,46 @@ def summarize_message(msg: dict) -> str:
     )
 
 
+def default_state_dir() -> Path:
+    """Where a signed replay keeps its seq state: $XDG_STATE_HOME/parkagent, else
+    ~/.local/state/parkagent (the XDG base directory rule for state that outlives a run)."""
+    base = os.environ.get("XDG_STATE_HOME")
+    root = Path(base) if base and Path(base).is_absolute() else Path.home() / ".local" / "state"
+    return root / "parkagent"
+
+
+class Signing:
+    """The signers and durable seq counters of a signed replay, one per vehicle id, open
+    for the whole run (the counter holds the vehicle's seq lock meanwhile)."""
+
+    def __init__(self, key_file: Path, state_dir: Path):
+        self.key_file = key_file
+        self.state_dir = state_dir
+        self.signers: dict = {}
+        self.counters: dict = {}
+
+    def for_vehicle(self, vehicle_id: str):
+        from agent.signing import message_signer
+        from agent.state import SeqCounter
+
+        if vehicle_id not in self.signers:
+            self.signers[vehicle_id] = message_signer(self.key_file, vehicle_id)
+            # block=1: one durable reservation per message (a message per segment is
+            # cheap to fsync), so that seq runs 1, 2, 3 across runs without gaps
+            self.counters[vehicle_id] = SeqCounter(self.state_dir, vehicle_id, block=1)
+        return self.signers[vehicle_id], self.counters[vehicle_id]
+
+    def close(self) -> None:
+        for c in self.counters.values():
+            c.close()
+
+
 def run(args: argparse.Namespace) -> int:
+    from agent.io.atomic import atomic_output
     from agent.messages import MessageWriter
     from agent.replay import replay_trip
     from agent.trip import find_trip
+    from agent.vehicle import load_vehicle
 
     trips = [Path(t) for t in args.trips]
     if not trips:
@@ -68,58 +120,87 @@ def run(args: argparse.Namespace) -> int:
         if not trips:
             raise InputError(SHIPPED, "no trips given and no shipped trips found")
         print(f"no trip given: replaying the shipped trips in {SHIPPED}", file=sys.stderr)
+    if args.key:
+        key_file = Path(args.key)
+        if not key_file.is_file():
+            raise InputError(key_file, "no such key file")
+    elif args.state_dir:
+        raise InputError(None, "--state-dir keeps the seq of signed messages: give --key too")
     to_stdout = args.out == "-"
     report = sys.stderr if to_stdout else sys.stdout
-    shared_out = None
-    if args.out and not to_stdout:
-        shared_out = _open_out(Path(args.out))
-    status = 0
     seq = 1
-    try:
+    with contextlib.ExitStack() as stack:
+        signing = None
+        if args.key:
+            state_dir = Path(args.state_dir) if args.state_dir else default_state_dir()
+            signing = Signing(key_file, state_dir)
+            stack.callback(signing.close)
+        shared_out = None
+        if args.out and not to_stdout:
+            # Written under a temporary name, renamed over FILE when every trip is done:
+            # a run that fails leaves FILE as it was.
+            shared_out = stack.enter_context(_open_out(Path(args.out), atomic_output))
         for trip_dir in trips:
             files = find_trip(trip_dir, args.radar, args.gps, args.vehicle, args.map)
-            if to_stdout:
-                stream, path = sys.stdout.buffer, "stdout"
-            elif shared_out is not None:
-                stream, path = shared_out, args.out
-            else:
-                out_path = Path("out") / f"{files.name}.{args.format}"
-                stream, path = _open_out(out_path), str(out_path)
-            writer = MessageWriter(stream, args.format)
-            print(f"trip {files.name} ({trip_dir})", file=report)
+            vehicle = load_vehicle(files.vehicle)
+            sign, seq_source = None, None
+            if signing is not None:
+                sign, counter = signing.for_vehicle(vehicle.vehicle_id)
+                seq_source = counter.next
+            with contextlib.ExitStack() as trip_stack:
+                if to_stdout:
+                    stream, path = sys.stdout.buffer, "stdout"
+                elif shared_out is not None:
+                    stream, path = shared_out, args.out
+                else:
+                    out_path = Path("out") / f"{files.name}.{args.format}"
+                    stream = trip_stack.enter_context(_open_out(out_path, atomic_output))
+                    path = str(out_path)
+                writer = MessageWriter(stream, args.format)
+                print(f"trip {files.name} ({trip_dir})", file=report)
 
-            def emit(msg: dict, writer=writer) -> None:
-                writer.write(msg)
-                if not args.quiet:
-                    print(summarize_message(msg), file=report, flush=True)
+                def emit(msg: dict, writer=writer, sign=sign) -> None:
+                    writer.write(sign(msg) if sign is not None else msg)
+                    if not args.quiet:
+                        print(summarize_message(msg), file=report, flush=True)
 
-            t0 = time.perf_counter()
-            result = replay_trip(files, emit=emit, seq_start=seq, progress=_progress(files))
-            elapsed = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                result = replay_trip(
+                    files,
+                    emit=emit,
+                    vehicle=vehicle,
+                    seq_start=seq,
+                    seq_source=seq_source,
+                    progress=_progress(files),
+                )
+                elapsed = time.perf_counter() - t0
             seq += len(result.messages)
-            if stream is not sys.stdout.buffer and stream is not shared_out:
-                stream.close()
             speed = result.duration_s / elapsed if elapsed > 0 else float("inf")
+            signed = ", signed" if sign is not None else ""
             print(
-                f"  {len(result.messages)} messages -> {path}; {result.frames} frames, "
+                f"  {len(result.messages)} messages{signed} -> {path}; {result.frames} frames, "
                 f"{result.fixes} fixes, {result.projected} of {result.detections} detections "
                 f"placed; {result.duration_s:.0f} s of driving in {elapsed:.1f} s "
                 f"({speed:.0f}x real time)",
                 file=report,
             )
             print(f"  skipped: {result.skips.summary()}", file=report)
-    finally:
-        if shared_out is not None:
-            shared_out.close()
-    return status
+            if sign is not None and result.messages:
+                seqs = [m["seq"] for m in result.messages]
+                print(f"  seq {min(seqs)}..{max(seqs)} ({counter.path})", file=report)
+    return 0
 
 
-def _open_out(path: Path):
+@contextlib.contextmanager
+def _open_out(path: Path, atomic_output):
+    """The output file, written under a temporary name and renamed over ``path`` only when
+    the block ends without an error; a write error names the file (exit status 2)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        return open(path, "wb")  # noqa: SIM115 - closed by the caller
+        with atomic_output(path) as stream:
+            yield stream
     except OSError as e:
-        raise InputError(path, f"cannot write: {e.strerror}") from None
+        raise InputError(path, f"cannot write: {e.strerror or e}") from None
 
 
 def _progress(files):

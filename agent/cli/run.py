@@ -6,11 +6,11 @@ import argparse
 import queue
 import signal
 import threading
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from agent.errors import InputError
+from agent.signing import message_signer
 
 if TYPE_CHECKING:
     from agent.sinks.ownmap import OwnMapSink
@@ -120,22 +120,6 @@ def apply_flags(cfg, args: argparse.Namespace):
         sinks["spool"] = False
     cfg.sinks = sinks
     return cfg
-
-
-def message_signer(key_file: Path, vehicle_id: str) -> Callable[[dict], dict]:
-    """The HMAC signer for this vehicle's messages, from a key file in the fusion service's
-    format (agent/fusion/auth.py): the entry under the vehicle's own id. A key file without
-    it is refused at start rather than sending messages the service would reject."""
-    from agent.fusion.auth import load_keys, sign
-
-    keys = load_keys(key_file)
-    if vehicle_id not in keys:
-        raise InputError(
-            key_file,
-            f"no key for vehicle {vehicle_id!r} (has: {', '.join(sorted(keys)) or 'none'})",
-        )
-    key = keys[vehicle_id]
-    return lambda msg: sign(msg, key)
 
 
 def own_map_sink(cfg, state_dir: Path, spool_dir: Path, calibration, stall_map) -> OwnMapSink:

@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 
 def fsync_dir(path: str | Path) -> None:
@@ -43,6 +46,34 @@ def write_atomic(path: str | Path, data: bytes, mode: int = 0o644, fsync: bool =
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)  # a full disk must not also be left with half a file
+        raise
+    if fsync:
+        fsync_dir(path.parent)
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, fsync: bool = False) -> Iterator[BinaryIO]:
+    """A binary stream whose bytes replace ``path`` only when the ``with`` block ends
+    without an exception: a run that fails half-way (bad input, a full disk, Ctrl-C)
+    leaves the old file as it was instead of a truncated one. The temporary file sits
+    beside the target under a unique hidden name and is removed on failure. Raises
+    OSError."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        # mkstemp makes the file 0600; an output file gets the usual umask-based mode.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
         raise
     if fsync:
         fsync_dir(path.parent)
