@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.errors import InputError
+from agent.io.tomlkeys import check_tables
+from agent.sinks import SINK_KEYS
 
 
 @dataclass
@@ -85,8 +87,10 @@ _WANT = {
 
 def load_config(path: str | Path) -> AgentConfig:
     path = Path(path)
+    text = ""
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except IsADirectoryError:
@@ -95,10 +99,11 @@ def load_config(path: str | Path) -> AgentConfig:
         raise InputError(path, f"cannot read: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(path, f"not valid TOML: {e}") from None
-    return parse_config(doc, path)
+    return parse_config(doc, path, text)
 
 
-def parse_config(doc: dict, path: str | Path) -> AgentConfig:
+def parse_config(doc: dict, path: str | Path, text: str = "") -> AgentConfig:
+    """``text``: the file's text, for the line of an unknown key."""
     path = Path(path)
     where = str(path)
     cfg = AgentConfig(where=where)
@@ -108,24 +113,12 @@ def parse_config(doc: dict, path: str | Path) -> AgentConfig:
         q = Path(p)
         return q if q.is_absolute() else base / q
 
-    known = set(_KEYS) | {"sinks"}
-    unknown = sorted(set(doc) - known)
-    if unknown:
-        raise InputError(
-            path,
-            f"unknown section(s) {', '.join(f'[{u}]' for u in unknown)}; "
-            f"known: {', '.join(f'[{k}]' for k in sorted(known))}",
-        )
+    for section in (*_KEYS, "sinks"):
+        if not isinstance(doc.get(section, {}), dict):
+            raise InputError(path, f"{section} must be a table ([{section}])")
+    check_tables(doc, {**_KEYS, "sinks": {k: "" for k in SINK_KEYS}}, path, text)
     for section, keys in _KEYS.items():
         table = doc.get(section, {})
-        if not isinstance(table, dict):
-            raise InputError(path, f"{section} must be a table ([{section}])")
-        bad = sorted(set(table) - set(keys))
-        if bad:
-            raise InputError(
-                path,
-                f"[{section}] unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(keys))}",
-            )
         for key, (attr, types, check) in keys.items():
             if key not in table:
                 continue

@@ -134,3 +134,58 @@ def read_messages(path: str | Path) -> list[dict]:
     except OSError as e:
         raise InputError(path, f"cannot read: {e.strerror}") from None
     return list(iter_messages(data, str(path)))
+
+
+def describe_document(doc) -> str:
+    """What a JSON document that is not an occupancy message most likely is, for an error
+    message ("a GeoJSON FeatureCollection (a stall map?)") rather than "not JSON"."""
+    if not isinstance(doc, dict):
+        return f"a JSON {type(doc).__name__}"
+    schema = doc.get("schema")
+    if doc.get("type") == "FeatureCollection":
+        if schema == "parkagent.fusedmap/1":
+            return "a fused map (GeoJSON from parkagent fuse)"
+        return "a GeoJSON FeatureCollection (a stall map?)"
+    if schema == "parkagent.calibration/1":
+        return "a calibration file (parkagent calibrate)"
+    if schema is None and isinstance(doc.get("stalls"), list):
+        return "ground truth (a truth.json)"
+    if isinstance(schema, str):
+        return f"a document of schema {schema!r}"
+    return "a JSON object without a 'schema'"
+
+
+def read_occupancy_messages(path: str | Path) -> list[dict]:
+    """``read_messages`` for a file a person named (``evaluate --messages``, ``plot``,
+    ``parkagent messages``): a file that holds no message, or holds something other than
+    occupancy messages (a stall map, a truth file), is an InputError that says what it
+    holds, with the line (JSON Lines) or the message's number (msgpack)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a directory, not a messages file") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror}") from None
+    want = f"not occupancy messages (JSON Lines or msgpack of schema {SCHEMA!r})"
+    try:
+        msgs = list(iter_messages(data, str(path)))
+    except InputError:
+        try:
+            doc = json.loads(data)
+        except (ValueError, UnicodeDecodeError):
+            raise  # neither JSON Lines nor one JSON document: the line-level error says where
+        raise InputError(path, f"{describe_document(doc)}, {want}") from None
+    if not msgs:
+        what = "empty" if not data.strip() else "holds no message"
+        raise InputError(path, f"{what}: no occupancy message to read")
+    jsonl = data.lstrip()[:1] == b"{"
+    lines = [i for i, ln in enumerate(data.splitlines(), 1) if ln.strip()] if jsonl else []
+    for i, msg in enumerate(msgs):
+        if msg.get("schema") != SCHEMA:
+            where = {"line": lines[i]} if jsonl else {}
+            n = "" if jsonl else f"message {i + 1}: "
+            raise InputError(path, f"{n}{describe_document(msg)}, {want}", **where)
+    return msgs

@@ -54,7 +54,7 @@ def find_trip(
                     return d / n
         if required:
             where = d if d is not None else Path(".")
-            raise InputError(where, f"no {what} file ({' or '.join(names[:2])}) in the trip")
+            raise InputError(where, f"no {what} file ({_one_of(names)}) in the trip{_hint(d)}")
         return None
 
     name = d.resolve().name if d is not None else "trip"
@@ -65,4 +65,30 @@ def find_trip(
         vehicle=pick(vehicle, ("vehicle.toml",), "vehicle", True),
         map=pick(stall_map, ("map.geojson", "map.json"), "map", False),
         truth=pick(truth, ("truth.json",), "truth", False),
+    )
+
+
+def _one_of(names: tuple[str, ...]) -> str:
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def _hint(d: Path | None) -> str:
+    """What to do instead: a folder of trips is not a trip (``replay DIR/*``); else what a
+    trip directory holds."""
+    if d is None:
+        return ""
+    try:
+        trips = sorted(
+            p.name
+            for p in d.iterdir()
+            if p.is_dir() and any((p / n).is_file() for n in RADAR_NAMES)
+        )
+    except OSError:
+        trips = []
+    if trips:
+        shown = ", ".join(trips[:4]) + (", ..." if len(trips) > 4 else "")
+        return f"; it holds trip directories ({shown}): name them, e.g. `parkagent replay {d}/*`"
+    return (
+        "; a trip directory holds radar.log (CAN frames, candump -L), gps.nmea and "
+        "vehicle.toml, and optionally map.geojson and truth.json (docs/formats.md §3)"
     )

@@ -9,8 +9,31 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.errors import InputError, read_text_file
+from agent.io.tomlkeys import check_tables
 
 DEFAULT_PROFILE = "conti-ars-srr"
+
+# The vehicle file's tables and their keys (docs/formats.md §4 (vehicle file)). A key not
+# listed is an error naming its line and the nearest known key (agent.io.tomlkeys), so a
+# typo is never silently ignored: a new key is one line here, and read in parse_vehicle.
+# [radar]'s keys besides these are its profile's options, checked by agent.radar.profile
+# against that profile's own list.
+VEHICLE_KEYS: dict[str, dict[str, str] | None] = {
+    "vehicle": {"id": "the vehicle's id, in every message"},
+    "gps": {
+        "antenna_x": "m forward of the reference point",
+        "antenna_y": "m to the left",
+    },
+    "radar": None,
+    "radar.sensors": {
+        "id": "the sensor id in the CAN ids",
+        "x": "m forward of the reference point",
+        "y": "m to the left",
+        "yaw_deg": "boresight, counter-clockwise from forward",
+        "fov_deg": "field of view",
+        "range_m": "range",
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -65,6 +88,7 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     except tomllib.TOMLDecodeError as e:
         # tomllib's message ends with "(at line L, column C)": keep it, it is the location.
         raise InputError(path, f"not valid TOML: {e}") from None
+    check_tables(doc, VEHICLE_KEYS, path, text)
     veh = doc.get("vehicle", {})
     gps = doc.get("gps", {})
     radar = doc.get("radar", {})

@@ -71,12 +71,15 @@ def test_missing_file_is_a_one_line_error(trip, tmp_path, victim):
     assert len(lines) == 1 and str(trip) in lines[0]
 
 
-def test_empty_files_are_reported_not_fatal(trip, tmp_path):
+def test_an_empty_radar_log_is_an_error_that_names_it(trip, tmp_path):
+    # Not a run that "completed" with nothing in it: a trip with no frame says nothing true.
     (trip / "radar.log").write_text("")
-    r, msgs = replay_jsonl(trip, tmp_path)
-    assert r.returncode == 0, r.stderr
+    (tmp_path / "m.jsonl").write_text('{"old": 1}\n')
+    r, _ = replay_jsonl(trip, tmp_path)
+    assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
-    assert all(m["segment"]["points"] == 0 for m in msgs)
+    assert f"{trip / 'radar.log'}: the radar log is empty" in r.stderr
+    assert (tmp_path / "m.jsonl").read_text() == '{"old": 1}\n'  # --out kept as it was
 
 
 def test_map_that_is_not_json_names_the_file_and_line(trip, tmp_path):

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from agent.evaluate import evaluate_messages, format_table, to_json
     from agent.io.stallmap import load_stall_map
     from agent.io.truth import load_truth
-    from agent.messages import read_messages
+    from agent.messages import read_occupancy_messages
     from agent.replay import replay_trip
     from agent.trip import find_trip
 
@@ -66,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
         if files.map is not None:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
-        messages = read_messages(args.messages) if args.messages else replay_trip(files).messages
+        messages = (
+            read_occupancy_messages(args.messages) if args.messages else replay_trip(files).messages
+        )
         passed = None
         if truth.passed is None and files.map is not None:
             passed = trip_passed_stalls(files)

@@ -339,12 +339,12 @@ def plot_trip(
     from agent.errors import InputError, SkipCounter
     from agent.io.stallmap import load_stall_map
     from agent.io.truth import load_truth
-    from agent.messages import read_messages
+    from agent.messages import read_occupancy_messages
     from agent.replay import replay_trip
     from agent.trip import find_trip
 
     files = find_trip(trip_dir)
-    messages = read_messages(messages_path) if messages_path is not None else None
+    messages = read_occupancy_messages(messages_path) if messages_path is not None else None
     rr = replay_trip(files, keep_results=True, detect_params=detect_params)
     pipe = rr.pipeline
     proj = pipe.front.projection

@@ -17,6 +17,22 @@ from typing import Protocol, runtime_checkable
 
 from agent.errors import InputError
 
+# The [sinks] table's keys (systemd/parkagent.toml.example); agent.config checks a file
+# against them (with the line and the nearest key) before the sinks are built.
+SINK_KEYS = frozenset(
+    {
+        "spool",
+        "spool_dir",
+        "spool_max_bytes",
+        "spool_file_bytes",
+        "spool_fsync",
+        "udp",
+        "unix",
+        "stdout",
+        "max_datagram",
+    }
+)
+
 
 @runtime_checkable
 class Sink(Protocol):
@@ -105,18 +121,7 @@ def sinks_from_config(
     from agent.sinks.spool import DEFAULT_FILE_BYTES, DEFAULT_MAX_BYTES, SpoolSink
     from agent.sinks.stdout import StdoutSink
 
-    known = {
-        "spool",
-        "spool_dir",
-        "spool_max_bytes",
-        "spool_file_bytes",
-        "spool_fsync",
-        "udp",
-        "unix",
-        "stdout",
-        "max_datagram",
-    }
-    unknown = sorted(set(cfg) - known)
+    unknown = sorted(set(cfg) - SINK_KEYS)
     if unknown:
         raise InputError(where, f"[sinks] unknown key(s): {', '.join(unknown)}")
 
