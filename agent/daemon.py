@@ -113,8 +113,12 @@ class Daemon:
         log=None,
         stop_event: threading.Event | None = None,
         status_event: threading.Event | None = None,
+        require_open: bool = False,
     ):
+        """``require_open``: a CAN interface or GPS device that cannot be opened at start
+        is an InputError (exit status 2) instead of being retried until it can."""
         self.p = parts
+        self.require_open = require_open
         self.gps_loss_s = gps_loss_s
         self.status_interval_s = status_interval_s
         self.stats_path = Path(stats_path) if stats_path else None
@@ -153,6 +157,13 @@ class Daemon:
         self._worker.start()
         for r in self.p.readers:
             r.start()
+        if self.require_open:
+            from agent.interfaces.opening import first_open_error, first_open_failures
+
+            failed = first_open_failures(self.p.readers, self._stop)
+            if failed:
+                self._abandon()
+                raise first_open_error(failed)
         self._wait_for_can()
         self._state = "running"
         self.p.notifier.ready(self.status_line())
@@ -345,6 +356,18 @@ class Daemon:
                 # A reader thread only ends on stop(); anything else is a bug: exit non-zero
                 # so that systemd restarts the agent (Restart=on-failure).
                 self.fatal = f"reader {r.name} stopped unexpectedly: {r.last_error}"
+
+    def _abandon(self) -> None:
+        """Stops before anything was received (a device that would not open): the
+        threads end, the sinks close, no message is made."""
+        self._state = "stopped"
+        for r in self.p.readers:
+            r.stop()
+        for r in self.p.readers:
+            r.join(timeout=5.0)
+        self._work.put(None)
+        self._worker.join()
+        self.p.sinks.close()
 
     def _shutdown(self) -> None:
         self._state = "stopping"

@@ -122,7 +122,7 @@ def test_unit_settings():
     s = "Service"
     assert _one(u, s, "Type") == "notify"
     assert _one(u, s, "NotifyAccess") == "main"
-    assert _one(u, s, "ExecStart") == f"{EXEC_PATH} run --config /etc/parkagent/agent.toml"
+    assert _one(u, s, "ExecStart") == f"{EXEC_PATH} run --wait --config /etc/parkagent/agent.toml"
     assert _one(u, s, "Restart") == "on-failure"
     assert _one(u, s, "WatchdogSec").endswith("s")
     assert _one(u, s, "DynamicUser") == "yes"

@@ -30,7 +30,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         import matplotlib  # noqa: F401
     except ModuleNotFoundError:
-        print("parkagent: plot needs matplotlib (pip install 'parkagent[study]')", file=sys.stderr)
+        # matplotlib is one of parkagent's own dependencies: a broken install
+        print(
+            "parkagent: plot needs matplotlib, which this install lacks: reinstall parkagent "
+            "(pip install . in a clone of the repository)",
+            file=sys.stderr,
+        )
         return 1
     from agent.plot.trip import plot_trip
     from agent.trip import find_trip

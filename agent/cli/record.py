@@ -5,6 +5,7 @@ prefix, and a copy of the vehicle file)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import queue
 import shutil
 import signal
@@ -28,32 +29,53 @@ def add_parser(sub) -> None:
         ),
     )
     p.add_argument("--out", required=True, metavar="DIR", help="the trip directory to write")
-    p.add_argument("--channel", default="can0", metavar="IFACE")
-    p.add_argument("--interface", default="socketcan", metavar="NAME")
-    p.add_argument("--gps-device", metavar="DEV", help="serial NMEA receiver")
-    p.add_argument("--baud", type=int, default=9600)
+    p.add_argument(
+        "--channel", default="can0", metavar="IFACE", help="CAN interface to record (default can0)"
+    )
+    p.add_argument(
+        "--interface",
+        default="socketcan",
+        metavar="NAME",
+        help="python-can interface (default socketcan)",
+    )
+    p.add_argument("--gps-device", metavar="DEV", help="serial NMEA receiver, e.g. /dev/ttyUSB0")
+    p.add_argument(
+        "--baud", type=int, default=9600, metavar="N", help="serial baud rate (default 9600)"
+    )
     p.add_argument("--vehicle", metavar="FILE", help="vehicle file to copy into the trip")
     p.add_argument("--map", metavar="FILE", help="stall map to copy into the trip")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop this many seconds after the start, whatever the devices do",
+    )
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="wait for a CAN interface or GPS device that cannot be opened at start, "
+        "retrying (without it: exit status 2 at once)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import can  # noqa: F401 - loaded here, not in the reader thread while frames go by
 
+    from agent.interfaces.opening import first_open_error, first_open_failures
     from agent.interfaces.socketcan import CanReader
     from agent.io.candump import format_candump
 
+    t_start = time.monotonic()
+    deadline = t_start + args.duration if args.duration is not None else None
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(None, f"--duration must be a positive number, not {args.duration}")
+    if args.baud <= 0:
+        raise InputError(None, f"--baud must be a positive number, not {args.baud}")
+    for given in (args.vehicle, args.map):
+        if given and not Path(given).is_file():
+            raise InputError(given, "no such file")
     out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(out, f"cannot create: {e.strerror}") from None
-    for given, name in ((args.vehicle, "vehicle.toml"), (args.map, "map.geojson")):
-        if given:
-            if not Path(given).is_file():
-                raise InputError(given, "no such file")
-            shutil.copyfile(given, out / name)
     inbox: queue.Queue = queue.Queue(maxsize=8192)
     readers = [CanReader(args.channel, None, inbox, args.interface)]
     if args.gps_device:
@@ -63,14 +85,42 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    for r in readers:
+        r.start()
+
+    def halt() -> None:
+        for r in readers:
+            r.stop()
+        for r in readers:
+            r.join(timeout=5.0)
+
+    if not args.wait:
+        # Nothing is written before the devices are known to open: a mistyped channel
+        # leaves no empty trip behind.
+        failed = first_open_failures(readers, stop)
+        if failed:
+            halt()
+            raise first_open_error(failed)
+    made_dir = not out.exists()
+    new_files = [p for p in (out / "radar.log", out / "gps.nmea") if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for given, name in ((args.vehicle, "vehicle.toml"), (args.map, "map.geojson")):
+            if given:
+                shutil.copyfile(given, out / name)
+    except OSError as e:
+        halt()
+        raise InputError(out, f"cannot write: {e.strerror}") from None
+
+    def over() -> bool:
+        return stop.is_set() or (deadline is not None and time.monotonic() >= deadline)
+
     frames = lines = 0
     with open(out / "radar.log", "ab") as radar, open(out / "gps.nmea", "a") as gps:
-        for r in readers:
-            r.start()
-        # Ready once the bus is open: a missing interface is retried (and said so), and
-        # nothing is "recording" before it is.
+        # Ready once the bus is open (with --wait it may take a while, said once); the
+        # --duration deadline holds meanwhile too.
         t_say = time.monotonic() + 2.0
-        while not readers[0].connected.is_set() and not stop.is_set():
+        while not readers[0].connected.is_set() and not over():
             if time.monotonic() > t_say:
                 print(
                     f"parkagent: waiting for {args.channel}: {readers[0].last_error}",
@@ -79,9 +129,10 @@ def run(args: argparse.Namespace) -> int:
                 )
                 t_say = float("inf")
             stop.wait(0.02)
-        deadline = time.monotonic() + args.duration if args.duration else None
-        print(f"parkagent: recording {args.channel} into {out}", file=sys.stderr, flush=True)
-        print("parkagent: ready", file=sys.stderr, flush=True)
+        opened = readers[0].connected.is_set()
+        if opened:
+            print(f"parkagent: recording {args.channel} into {out}", file=sys.stderr, flush=True)
+            print("parkagent: ready", file=sys.stderr, flush=True)
 
         def drain(timeout: float) -> None:
             """Writes what the readers handed over (waiting up to timeout for the first)."""
@@ -110,12 +161,9 @@ def run(args: argparse.Namespace) -> int:
                 radar.flush()
                 gps.flush()
 
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        while opened and not over():
             drain(0.1)
-        for r in readers:
-            r.stop()
-        for r in readers:
-            r.join(timeout=5.0)
+        halt()
         drain(0.0)
     faults = {}
     for r in readers:
@@ -130,4 +178,20 @@ def run(args: argparse.Namespace) -> int:
             "parkagent: faults: " + ", ".join(f"{k} {v}" for k, v in sorted(faults.items())),
             file=sys.stderr,
         )
+    if frames == 0 and lines == 0:
+        # nothing recorded: no empty files left behind as if it were a trip
+        for p in new_files:
+            with contextlib.suppress(OSError):
+                if p.stat().st_size == 0:
+                    p.unlink()
+        if made_dir:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only if empty
+    if not opened and not stop.is_set():
+        print(
+            f"parkagent: {args.channel} never opened within the {args.duration:g} s: "
+            f"{readers[0].last_error}",
+            file=sys.stderr,
+        )
+        return 1
     return 0

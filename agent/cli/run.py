@@ -40,6 +40,13 @@ def add_parser(sub) -> None:
     p.add_argument("--gpsd", metavar="HOST:PORT", help="read TPV reports from gpsd instead")
     p.add_argument("--no-gps", action="store_true", help="no GPS source (tests)")
     p.add_argument(
+        "--wait",
+        action="store_true",
+        help="keep retrying a CAN interface or GPS device that cannot be opened at start "
+        "(the systemd unit does: at boot a USB receiver may come later); without it, "
+        "exit status 2 at once",
+    )
+    p.add_argument(
         "--gps-loss", type=float, metavar="S", help="seconds without a fix that close a segment"
     )
     p.add_argument(
@@ -228,6 +235,7 @@ def run(args: argparse.Namespace) -> int:
             stats_path=args.stats_json,
             stop_event=stop,
             status_event=status_event,
+            require_open=not args.wait,
         )
     except BaseException:
         sinks.close()
