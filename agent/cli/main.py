@@ -16,6 +16,7 @@ from agent.errors import InputError
 SUBCOMMANDS = (
     "replay",
     "evaluate",
+    "messages",
     "simulate",
     "run",
     "record",

@@ -21,7 +21,21 @@ from pathlib import Path
 
 import pytest
 
-VCAN_IFACE = os.environ.get("PARKAGENT_VCAN", "vcan0")
+
+def _iface_for_this_process() -> str:
+    """vcan0, or $PARKAGENT_VCAN; under pytest-xdist each worker gets its own interface
+    (gw0 vcan0, gw1 vcan1, ...), since several tests take theirs down or delete it."""
+    given = os.environ.get("PARKAGENT_VCAN")
+    if given:
+        return given
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    n = worker[2:] if worker.startswith("gw") and worker[2:].isdigit() else "0"
+    return f"vcan{n}"
+
+
+VCAN_IFACE = _iface_for_this_process()
+# Helpers started outside a fixture (a module's prestart) read it from here.
+os.environ["PARKAGENT_VCAN"] = VCAN_IFACE
 ARPHRD_CAN = 280  # /sys/class/net/<if>/type of a CAN interface (linux/if_arp.h)
 IFF_UP = 0x1
 HERE = Path(__file__).resolve().parent
@@ -48,7 +62,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def pytest_collection_finish(session: pytest.Session) -> None:
     """A test module may define ``prestart()``: it is called once, after collection and
     before the first test, so that a slow start (a daemon's imports take a minute and more
-    in the VM) overlaps the tests that run before that module. Only for selected tests."""
+    in the VM) overlaps the tests that run before that module. Only for selected tests, and
+    not under pytest-xdist: every worker collects every test, so each would start one, and
+    there the other workers' tests overlap the start anyway."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return
     seen = set()
     for item in session.items:
         mod = getattr(item, "module", None)

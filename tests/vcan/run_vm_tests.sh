@@ -3,7 +3,7 @@
 # once under QEMU (virtme-ng, host root shared read-only over 9p), bring up vcan0 inside, run
 # one command, hand back its stdout, stderr and exit code.
 #
-#   tests/vcan/run_vm_tests.sh                    # pytest tests/vcan -q, in the VM
+#   tests/vcan/run_vm_tests.sh                    # pytest tests/vcan -q -n CPUS, in the VM
 #   tests/vcan/run_vm_tests.sh -x -k smoke tests/vcan   # other pytest arguments
 #   tests/vcan/run_vm_tests.sh --exec 'candump -n 1 vcan0 & cansend vcan0 123#00; wait'
 #
@@ -14,7 +14,7 @@
 # repo root inside the guest; pytest runs with <repo>/.venv/bin/python, which must exist.
 #
 # Environment (all optional):
-#   PARKAGENT_VM_TIMEOUT  whole VM run, boot included, in seconds (default 1200)
+#   PARKAGENT_VM_TIMEOUT  whole VM run, boot included, in seconds (default 1800)
 #   PARKAGENT_VM_CPUS     guest vCPUs (default 2)
 #   PARKAGENT_VM_MEMORY   guest memory (default 2G; heavy imports need well over 1G)
 #   PARKAGENT_VM_SETUP    0 to skip tests/vcan/setup_vm.sh (default 1: run it, ~1 s when done)
@@ -29,7 +29,7 @@ set -uo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd -P)
 repo=$(cd "$here/../.." && pwd -P)
 cache=${PARKAGENT_VM_CACHE:-/var/cache/parkagent-vm}
-limit=${PARKAGENT_VM_TIMEOUT:-1200}
+limit=${PARKAGENT_VM_TIMEOUT:-1800}
 cpus=${PARKAGENT_VM_CPUS:-2}
 memory=${PARKAGENT_VM_MEMORY:-2G}
 
@@ -44,7 +44,10 @@ if [ "${1:-}" = --exec ]; then
     }
     shell_cmd=$2
 else
-    [ $# -gt 0 ] || set -- tests/vcan -q
+    # By default the slow daemon tests run in parallel, one module per worker (each worker
+    # on its own vcan interface: tests/vcan/conftest.py), as many workers as vCPUs: most of
+    # their time is spent waiting for a trip played at its recorded pace.
+    [ $# -gt 0 ] || set -- tests/vcan -q -n "$cpus" --dist loadfile
     py=$repo/.venv/bin/python
     [ -x "$py" ] || {
         say "no $py: create the project venv first"

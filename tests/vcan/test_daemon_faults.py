@@ -1,15 +1,19 @@
 """The live daemon (`parkagent run` on vcan0, GPS through a pty) riding out faults, on real
 SocketCAN. One daemon for the module (starting one costs a minute and more in the VM), and
-the tests are its phases, in file order:
+the tests are its phases, in file order. Every phase waits for what the daemon reports, with
+a generous limit, never for a time into the trip: in the VM on a loaded machine the daemon
+may run tens of seconds behind the bus.
 
-0. a load burst before the trip (no GPS yet): every frame received, none dropped;
-1. the pilot trip at its recorded pace; the GPS unplugged (pty closed) for 3 s and plugged
-   back (a new pty behind the same path): the loss closes the open segment (message 1),
+0. a load burst (no GPS yet): every frame received, none dropped;
+1. vcan0 taken down and up under traffic (the pilot's radar frames, no GPS): the daemon
+   keeps running, counts it, receives again;
+2. vcan0 deleted and re-created: the old socket is deaf for good, so the reader reopens;
+3. error frames (bus-off, controller RX overflow, restarted) injected: counted, in STATUS;
+4. the pilot trip with its GPS, once the daemon has caught up; the GPS unplugged (pty
+   closed) once the first segment has points, and plugged back (a new pty behind the same
+   path) once the daemon said it was lost: the loss closes the open segment (message 1),
    the reader reopens the device;
-2. vcan0 taken down and up: the daemon keeps running, counts it, receives again;
-3. vcan0 deleted and re-created: the old socket is deaf for good, so the reader reopens;
-4. error frames (bus-off, controller RX overflow, restarted) injected: counted, in STATUS;
-5. SIGTERM in the middle of the second segment: exit 0, its message is in the spool, the
+5. SIGTERM once the second segment has points: exit 0, its message is in the spool, the
    faults are reported on exit.
 """
 
@@ -46,6 +50,10 @@ pytestmark = pytest.mark.vcan
 REPO = Path(__file__).resolve().parents[2]
 PILOT = REPO / "replay_logs" / "pilot"
 GPS_LOSS_S = 1.5
+# Limits on what the daemon reports, generous for a loaded machine's VM: the daemon judges
+# GPS loss only once it has caught up with its input, which may take tens of seconds there.
+REPORT_S = 90.0
+CATCH_UP_S = 180.0
 BUSOFF = "20000040#0000000000000000"
 RX_OVERFLOW = "20000004#0001000000000000"
 RESTARTED = "20000100#0000000000000000"
@@ -84,6 +92,7 @@ class Scenario:
         )  # fmt: skip
         self.daemon = DaemonProcess(argv, echo=True).start()
         self.player: SocketCanPlayer | None = None
+        self.background: SocketCanPlayer | None = None
         self.gps: GpsPlayer | None = None
         self.marks: dict[str, float] = {}
 
@@ -94,30 +103,39 @@ class Scenario:
         readers = self.stats().get("readers", [])
         return readers[0]["counts"] if readers else {}
 
+    def start_background(self) -> None:
+        """The pilot's radar frames at their recorded pace, no GPS: traffic for the link
+        phases (detections with no fix are dropped by the daemon, as before a first fix)."""
+        if self.background is None:
+            self.background = SocketCanPlayer(self.frames, self.vcan)
+            self.background.start()
+            assert self.background.first.wait(30)
+
     def start_trip(self) -> None:
+        if self.background is not None:
+            self.background.stop()
+            self.background.join(10)
+        # The daemon first works off what the earlier phases left in its queues, so that
+        # the trip's GPS is not judged against a backlog.
+        wait_for(lambda: self.stats().get("inbox", 1) == 0, CATCH_UP_S, "the backlog", self.daemon)
         self.player = SocketCanPlayer(self.frames, self.vcan)
         self.gps = GpsPlayer(self.pty, self.schedule, self.player.wait_t0)
         self.gps.start()
         self.player.start()
-        assert self.player.first.wait(10)
+        assert self.player.first.wait(30)
 
-    def at(self, t_trip: float) -> float:
-        """Sleeps until t_trip seconds into the trip; returns the trip time now."""
-        t0 = self.player.t0
-        time.sleep(max(0.0, t0 + t_trip - time.time()))
-        now = time.time() - t0
-        if now > t_trip + 12.0 or not self.player.is_alive():
+    def trip_running(self, what: str) -> None:
+        if not self.player.is_alive():
             pytest.fail(
-                f"the phase due at {t_trip:.0f} s of the 47 s trip starts at {now:.0f} s: the "
-                f"earlier phases waited too long for the daemon\n{self.daemon.tail()}"
+                f"the 47 s trip ended before {what}: the daemon ran too far behind the bus\n"
+                f"{self.daemon.tail()}"
             )
-        return now
 
     def mark(self, name: str) -> None:
         self.marks[name] = time.time() - self.player.t0
 
     def close(self) -> None:
-        for t in (self.player, self.gps):
+        for t in (self.background, self.player, self.gps):
             if t is not None:
                 t.stop()
         self.daemon.kill()
@@ -171,63 +189,52 @@ def test_load_burst_before_the_trip_loses_nothing(live):
     assert live.stats()["points"] == 0 and live.stats()["detections"] > 1000
 
 
-def test_gps_pty_closed_and_reopened(live):
-    live.start_trip()
-    live.at(8.0)  # driving since ~3 s
-    live.pty.unplug()
-    live.mark("unplug")
-    assert live.daemon.wait_for_line("GPS lost: closing the open segment", 15), live.daemon.tail()
-    live.at(11.0)
-    live.pty.replug()
-    live.mark("replug")
-    assert live.daemon.wait_for_line("GPS back", 20), live.daemon.tail()
-    wait_for(lambda: live.stats()["gps_back"] == 1, 10, "stats: gps_back", live.daemon)
-    gps = live.stats()["readers"][1]["counts"]
-    assert gps["opened"] == 2 and gps["reconnects"] >= 1 and gps.get("read_failed", 0) >= 1
-    assert live.stats()["gps_lost"] == 1 and live.stats()["gps_back"] == 1
-
-
 def test_link_down_and_up_mid_run(live):
-    live.at(14.0)
+    live.start_background()
+    wait_for(lambda: live.stats().get("frames", 0) > 200, REPORT_S, "traffic", live.daemon)
     ip("link", "set", live.vcan, "down")
-    wait_for(lambda: live.can_counts().get("link_down", 0) >= 1, 20, "link_down", live.daemon)
-    time.sleep(1.5)
+    wait_for(lambda: live.can_counts().get("link_down", 0) >= 1, REPORT_S, "link_down", live.daemon)
+    time.sleep(1.5)  # frames sent meanwhile are lost on the bus (asserted below)
     frames_down = live.stats()["frames"]
     ip("link", "set", live.vcan, "up")
-    wait_for(lambda: live.can_counts().get("link_up", 0) >= 1, 20, "link_up", live.daemon)
-    wait_for(lambda: live.stats()["frames"] > frames_down + 200, 20, "frames after up", live.daemon)
-    assert live.player.lost > 0  # the frames sent while down were lost on the bus
+    wait_for(lambda: live.can_counts().get("link_up", 0) >= 1, REPORT_S, "link_up", live.daemon)
+    wait_for(
+        lambda: live.stats()["frames"] > frames_down + 200, REPORT_S, "frames after up", live.daemon
+    )
+    assert live.background.lost > 0  # the frames sent while down were lost on the bus
     assert live.daemon.alive()
-    wait_for(lambda: " up:" in live.stats()["status"], 10, "status: link up", live.daemon)
+    wait_for(lambda: " up:" in live.stats()["status"], REPORT_S, "status: link up", live.daemon)
     assert "link_down 1" in live.stats()["status"]
 
 
 def test_link_deleted_and_recreated(live):
-    live.at(19.0)
+    live.start_background()
     before = live.can_counts()
     ip("link", "del", "dev", live.vcan)
     ip("link", "add", "dev", live.vcan, "type", "vcan")
     ip("link", "set", "up", live.vcan)
     wait_for(
         lambda: live.can_counts().get("reconnects", 0) > before.get("reconnects", 0),
-        20,
+        REPORT_S,
         "the reader to reopen",
         live.daemon,
     )
     frames = live.stats()["frames"]
-    wait_for(lambda: live.stats()["frames"] > frames + 200, 30, "frames after", live.daemon)
+    wait_for(lambda: live.stats()["frames"] > frames + 200, REPORT_S, "frames after", live.daemon)
     c = live.can_counts()
     assert c["opened"] >= 2
     assert c.get("interface_gone", 0) + c.get("recv_failed", 0) >= 1
 
 
 def test_error_frames_counted_and_in_status(live, can_utils):
-    live.at(23.0)
     for frame in (BUSOFF, RX_OVERFLOW, RESTARTED):
         r = subprocess.run([can_utils["cansend"], live.vcan, frame], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
     wait_for(
-        lambda: live.can_counts().get("error_frame_restarted", 0) >= 1, 20, "errors", live.daemon
+        lambda: live.can_counts().get("error_frame_restarted", 0) >= 1,
+        REPORT_S,
+        "errors",
+        live.daemon,
     )
     c = live.can_counts()
     assert c["error_frame_bus_off"] == 1 and c["error_frame_rx_overflow"] == 1
@@ -236,9 +243,34 @@ def test_error_frames_counted_and_in_status(live, can_utils):
     assert live.daemon.alive()
 
 
+def test_gps_pty_closed_and_reopened(live):
+    live.start_trip()
+    # driving, with a segment open: the daemon has placed points of this trip
+    wait_for(lambda: live.stats()["points"] > 300, REPORT_S, "points placed", live.daemon)
+    live.trip_running("the GPS was unplugged")
+    live.pty.unplug()
+    live.mark("unplug")
+    assert live.daemon.wait_for_line("GPS lost: closing the open segment", REPORT_S), (
+        live.daemon.tail()
+    )
+    live.trip_running("the GPS was plugged back")
+    live.pty.replug()
+    live.mark("replug")
+    assert live.daemon.wait_for_line("GPS back", REPORT_S), live.daemon.tail()
+    wait_for(lambda: live.stats()["gps_back"] == 1, REPORT_S, "stats: gps_back", live.daemon)
+    gps = live.stats()["readers"][1]["counts"]
+    assert gps["opened"] == 2 and gps["reconnects"] >= 1 and gps.get("read_failed", 0) >= 1
+    assert live.stats()["gps_lost"] == 1 and live.stats()["gps_back"] == 1
+    live.marks["points_back"] = live.stats()["points"]
+
+
 def test_sigterm_mid_segment_loses_nothing(live):
-    t_term = live.at(27.0)
+    # the second segment has points (the first one's were counted before the loss)
+    back = live.marks.get("points_back", 0)
+    wait_for(lambda: live.stats()["points"] > back + 300, REPORT_S, "points after", live.daemon)
+    live.trip_running("SIGTERM")
     live.mark("term")
+    t_term = live.marks["term"]
     rc = live.daemon.terminate(400)
     assert rc == 0, live.daemon.tail()
     msgs = read_spool(live.state / "spool")
@@ -254,7 +286,7 @@ def test_sigterm_mid_segment_loses_nothing(live):
     assert second["t_end"] >= last_before_term - 0.3, (second, last_before_term)
     assert second["points"] > 100 and msgs[1]["stalls"]
     faults = live.daemon.wait_for_line("parkagent: faults:", 5)
-    # link_down: the down/up of test 2, and once more as the interface was deleted.
+    # link_down: the down/up of test 1, and once more as the interface was deleted.
     for word in ("link_down", "interface_gone 1", "error_frame_bus_off 1",
                  "error_frame_rx_overflow 1", "gps_lost 1"):  # fmt: skip
         assert word in faults, faults
