@@ -23,6 +23,8 @@ class InputError(Exception):
         super().__init__(str(self))
 
     def __str__(self) -> str:
+        if self.path is None and self.line is None:
+            return self.message  # a usage error: no file to name
         where = self.path or "<input>"
         if self.line is not None:
             where = f"{where}:{self.line}"

@@ -188,3 +188,14 @@ def test_scoring_against_the_truth_when_the_probe_passed(tmp_path):
     assert seen.errors <= 0.01 * n
     assert end.errors >= seen.errors + 5
     assert sum(c.observed for k, c in rep.at_end.items() if k != ">= 3") > 0
+
+
+def test_every_pass_gets_a_progress_line(capsys):
+    from agent.sim.fleet import _map
+
+    out = _map(None, lambda x: x * 2, [1, 2, 3], "pass", lambda x: f"car {x}")
+    assert out == [2, 4, 6]
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln.split(", ")[0] for ln in lines] == [
+        f"parkagent fuse --simulate: pass {i}/3 (car {i})" for i in (1, 2, 3)
+    ]

@@ -10,7 +10,7 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "bench",
-        help="benchmark the agent against a straightforward baseline (issue 4's targets)",
+        help="speed, memory and latency of the agent beside a straightforward baseline",
         description=(
             "Measures, side by side in one run and on one core: (a) clustering time of the "
             "agent's mean-shift against scikit-learn's MeanShift for n = 1,000 ... 100,000; "

@@ -19,7 +19,9 @@ def add_parser(sub) -> None:
             "segment and per trip. Replays the trip first when no messages are given."
         ),
     )
-    p.add_argument("trips", nargs="+", metavar="TRIP_DIR")
+    p.add_argument(
+        "trips", nargs="+", metavar="TRIP_DIR", help="trip directories with a truth.json"
+    )
     p.add_argument("--messages", metavar="FILE", help="messages (msgpack or JSON Lines)")
     p.add_argument("--truth", metavar="FILE", help="truth file instead of the trip's")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -42,8 +42,16 @@ def add_parser(sub) -> None:
         help="the state database (default "
         "$STATE_DIRECTORY/fusion.sqlite or /var/lib/parkagent/fusion.sqlite)",
     )
-    p.add_argument("--keys", metavar="FILE", help="per-vehicle HMAC keys (TOML [keys] table)")
-    p.add_argument("--calibration", metavar="FILE", help="Type I/II per kind (parkagent calibrate)")
+    p.add_argument(
+        "--keys",
+        metavar="FILE",
+        help="per-vehicle HMAC keys (TOML [keys] table); required, but for --simulate",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="Type I/II per kind (`parkagent calibrate` writes it); required to fuse",
+    )
     p.add_argument("--map", metavar="FILE", help="the stall map (GeoJSON): kinds and outlines")
     p.add_argument(
         "--udp",
@@ -128,7 +136,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="run the many-cars simulation and print the accuracy table",
     )
-    from agent.sim.fleet import add_arguments
+    from agent.sim.fleet_options import add_arguments
 
     add_arguments(sim)
     p.set_defaults(func=run)

@@ -70,10 +70,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.can_frames import CAN_EFF_FLAG, split_key
 from agent.errors import InputError
-from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
-from agent.interfaces.socketcan import SO_RCVBUFFORCE
 
 VM_HINT = (
     "this kernel has no CAN (vcan): run the harness inside the test VM, e.g. "
@@ -729,6 +726,10 @@ class FrameObserver(threading.Thread):
     give canplayer's timing error against the log."""
 
     def __init__(self, channel: str):
+        # (imported here: numpy, which `parkagent --help` does not need)
+        from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+        from agent.interfaces.socketcan import SO_RCVBUFFORCE
+
         super().__init__(name=f"observe-{channel}", daemon=True)
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         with contextlib.suppress(OSError):
@@ -745,6 +746,8 @@ class FrameObserver(threading.Thread):
         self._halt = threading.Event()
 
     def run(self) -> None:
+        from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+
         anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
         while not self._halt.is_set():
             try:
@@ -798,6 +801,8 @@ class PythonCanPlayer(threading.Thread):
     def run(self) -> None:
         import can
 
+        from agent.can_frames import split_key
+
         f = self.frames
         rel = f.t - f.t[0]
         with can.Bus(interface=self.interface, channel=self.channel) as bus:
@@ -833,6 +838,8 @@ class PythonCanPlayer(threading.Thread):
 
 
 def _raw_id(can_id) -> int:
+    from agent.can_frames import CAN_EFF_FLAG, split_key
+
     """struct can_frame's can_id of a FrameBatch id (the same but for ids > 0x7FF that
     lack the flag, which only a 29-bit frame can have)."""
     ident, ext = split_key(can_id)

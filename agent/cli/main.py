@@ -29,7 +29,38 @@ SUBCOMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _Summary(Exception):
+    """Raised by _SummaryOnly to stop a subcommand's add_parser after its first call."""
+
+
+class _SummaryOnly:
+    """Stands in for the subparsers action while the parser is built for another command:
+    a module's add_parser starts with ``sub.add_parser(name, help=...)``; that call's help
+    line is kept and the rest of add_parser, which may import heavy modules for its
+    defaults (scenes, the fleet), does not run. `parkagent --help` and `parkagent replay`
+    then import only what they use."""
+
+    def __init__(self):
+        self.help: str | None = None
+
+    def add_parser(self, name: str, **kwargs):
+        self.help = kwargs.get("help")
+        raise _Summary
+
+
+def _selected(argv: list[str]) -> str | None:
+    """The subcommand named on the command line: the first word that is not an option (the
+    top-level options take no value)."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The whole parser; given ``argv``, every subcommand but the one it names is only a
+    name and a help line (see _SummaryOnly)."""
+    selected = _selected(argv) if argv is not None else None
     parser = argparse.ArgumentParser(
         prog="parkagent",
         description=(
@@ -47,12 +78,19 @@ def build_parser() -> argparse.ArgumentParser:
             if e.name != f"agent.cli.{name}":
                 raise
             continue
+        if argv is not None and name != selected:
+            summary = _SummaryOnly()
+            try:
+                mod.add_parser(summary)
+            except _Summary:
+                sub.add_parser(name, help=summary.help)
+                continue
         mod.add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

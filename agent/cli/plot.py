@@ -19,7 +19,7 @@ def add_parser(sub) -> None:
             "judgements drawn are the messages' (the points still come from the replay)."
         ),
     )
-    p.add_argument("trip", metavar="TRIP_DIR")
+    p.add_argument("trip", metavar="TRIP_DIR", help="the trip directory to draw")
     p.add_argument("--messages", metavar="FILE", help="messages (msgpack or JSON Lines) to draw")
     p.add_argument("--out", metavar="PNG", help="the picture to write (default out/<trip>.png)")
     p.add_argument("--segment", type=int, metavar="N", help="draw only the N-th segment (from 1)")

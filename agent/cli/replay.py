@@ -31,7 +31,12 @@ def add_parser(sub) -> None:
         metavar="FILE",
         help="where the messages go ('-' for stdout); default: out/<trip>.<format> for each trip",
     )
-    p.add_argument("--format", choices=("msgpack", "jsonl"), default="msgpack")
+    p.add_argument(
+        "--format",
+        choices=("msgpack", "jsonl"),
+        default="msgpack",
+        help="msgpack (default: what the car sends) or JSON Lines",
+    )
     p.add_argument("--vehicle", metavar="FILE", help="vehicle file instead of the trip's")
     p.add_argument("--map", metavar="FILE", help="stall map instead of the trip's")
     p.add_argument("--radar", metavar="FILE", help="radar log instead of the trip's")

@@ -9,21 +9,20 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from agent.sim.scenes import DEFAULT_T0, SCENES, SceneOptions, scene_descriptions
-
-OVERRIDES = (
-    "--speed-mph X    the probe's target speed along the stalls (each pass; default: the "
+# The scene overrides' help (argparse lists them with the options).
+OVERRIDES = {
+    "--speed-mph": "the probe's target speed along the stalls (each pass; default: the "
     "scene's random draw: pilot/lot 5-10, street 13-20 mph)",
-    "--occupancy F    share of stalls occupied, 0..1 (pilot: 13 of 17; lot 0.60-0.75; street "
+    "--occupancy": "share of stalls occupied, 0..1 (pilot: 13 of 17; lot 0.60-0.75; street "
     "0.55-0.85)",
-    "--stalls N       pilot: stalls in the row (17); lot: stalls per row (20-25); street / long: "
+    "--stalls": "pilot: stalls in the row (17); lot: stalls per row (20-25); street / long: "
     "street stalls (36-45 / 40)",
-    "--duration S     long: minimum driving time in seconds (1800)",
-    "--traffic N      street / long: oncoming vehicles per minute (4-8 / 5)",
-    "--back-rows      lot: add the head-to-head rows behind each row (mapped as C-/D-)",
-    "--turnover R     lot / street / long: arrivals+departures per stall per hour (0: static; "
+    "--duration": "long: minimum driving time in seconds (1800)",
+    "--traffic": "street / long: oncoming vehicles per minute (4-8 / 5)",
+    "--back-rows": "lot: add the head-to-head rows behind each row (mapped as C-/D-)",
+    "--turnover": "lot / street / long: arrivals+departures per stall per hour (0: static; "
     "changing stalls get truth intervals)",
-)
+}
 
 
 def add_parser(sub) -> None:
@@ -37,20 +36,28 @@ def add_parser(sub) -> None:
             "(with 'passed'), simulation.json (how it was made). Deterministic: the same "
             "scene, seed and options give the same bytes."
         ),
-        epilog="scenes:\n" + _scene_help() + "\n\noverrides:\n  " + "\n  ".join(OVERRIDES),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    # scenes imports numpy and pyproj: only once this command is the one being run
+    from agent.sim.scenes import SCENES
+
+    p.epilog = "scenes:\n" + _scene_help()
+
     p.add_argument("scene", nargs="?", metavar="SCENE", help="one of: " + ", ".join(SCENES))
-    p.add_argument("--out", metavar="DIR", help="the trip directory to write (created)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="the trip directory to write (created); required, but for --list",
+    )
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
-    p.add_argument("--speed-mph", type=float, metavar="X")
-    p.add_argument("--occupancy", type=float, metavar="F")
-    p.add_argument("--stalls", type=int, metavar="N")
-    p.add_argument("--duration", type=float, metavar="S")
-    p.add_argument("--traffic", type=float, metavar="N")
-    p.add_argument("--back-rows", action="store_true")
-    p.add_argument("--turnover", type=float, default=0.0, metavar="R")
+    p.add_argument("--speed-mph", type=float, metavar="X", help=OVERRIDES["--speed-mph"])
+    p.add_argument("--occupancy", type=float, metavar="F", help=OVERRIDES["--occupancy"])
+    p.add_argument("--stalls", type=int, metavar="N", help=OVERRIDES["--stalls"])
+    p.add_argument("--duration", type=float, metavar="S", help=OVERRIDES["--duration"])
+    p.add_argument("--traffic", type=float, metavar="N", help=OVERRIDES["--traffic"])
+    p.add_argument("--back-rows", action="store_true", help=OVERRIDES["--back-rows"])
+    p.add_argument("--turnover", type=float, default=0.0, metavar="R", help=OVERRIDES["--turnover"])
     p.add_argument("--no-wander", action="store_true", help="drive exactly on the laid line")
     p.add_argument("--no-extended", action="store_true", help="no Obj_3_Extended frames")
     p.add_argument(
@@ -65,12 +72,19 @@ def add_parser(sub) -> None:
         metavar="TIME",
         help="UTC start, ISO 8601 or epoch seconds (default 2024-05-14T14:00:00Z)",
     )
-    p.add_argument("--vehicle-id", default="sim-probe-01", metavar="ID")
+    p.add_argument(
+        "--vehicle-id",
+        default="sim-probe-01",
+        metavar="ID",
+        help="the vehicle id written into vehicle.toml (default sim-probe-01)",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
 
 def _scene_help() -> str:
+    from agent.sim.scenes import scene_descriptions
+
     out = []
     for name, text in scene_descriptions().items():
         out.append(
@@ -85,6 +99,8 @@ def _usage(msg: str) -> int:
 
 
 def _parse_start(text: str | None) -> float | None:
+    from agent.sim.scenes import DEFAULT_T0
+
     if text is None:
         return DEFAULT_T0
     try:
@@ -101,6 +117,8 @@ def _parse_start(text: str | None) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.sim.scenes import SCENES, SceneOptions
+
     if args.list:
         print(_scene_help())
         return 0

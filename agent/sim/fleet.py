@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.evaluate import Counts, pct
+from agent.sim.fleet_options import FleetOptions, add_arguments, options_from_args  # noqa: F401
 
 # Places: scene name, the stalls option (lot: per row; street: total), the kind.
 PLACES = {
@@ -59,22 +60,6 @@ PLACES = {
     "street": {"stalls": 40, "kind": "parallel"},
 }
 PASS_BUCKETS = (1, 2, 3, 5, 10)
-
-
-@dataclass
-class FleetOptions:
-    seed: int = 1
-    hours: float = 3.0
-    cars: int = 6
-    pass_interval_min: float = 10.0
-    turnover_per_h: dict = field(default_factory=lambda: {"lot": 0.5, "street": 1.0})
-    occupancy: dict = field(default_factory=lambda: {"lot": 0.7, "street": 0.65})
-    calibration_trips: int = 6  # per place: fewer drives underestimate rare whole-segment errors
-    calibration: Path | None = None  # use this file instead of calibrating
-    jobs: int = 0  # 0: the CPU count
-    work_dir: Path | None = None  # keeps calibration.json, fusion.sqlite, map.geojson
-    start_utc: float | None = None
-    sample_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -345,7 +330,10 @@ def calibrate(opt: FleetOptions, pool, work: Path):
     counts: dict = {}
     segments: dict = {}
     names = []
-    for name, by_kind, segs in _map(pool, _calibration_trip, jobs):
+    done = _map(
+        pool, _calibration_trip, jobs, "calibration trip", lambda job: f"{job[0]}, seed {job[1]}"
+    )
+    for name, by_kind, segs in done:
         merge_counts(counts, by_kind)
         for kind, v in segs.items():
             segments.setdefault(kind, []).extend(v)
@@ -554,10 +542,24 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
 # -------------------------------------------------------------------------- running
 
 
-def _map(pool, fn, items):
-    if pool is None:
-        return [fn(x) for x in items]
-    return list(pool.map(fn, items, chunksize=1))
+def progress(text: str) -> None:
+    """A progress line on stderr (the report itself goes to stdout): a run takes minutes."""
+    print(f"parkagent fuse --simulate: {text}", file=sys.stderr, flush=True)
+
+
+def _map(pool, fn, items, what: str = "", describe=None):
+    """fn over items (in a process pool when there is one), in order; with ``what``, a
+    progress line as each one is done (``describe(item)`` says which)."""
+    items = list(items)
+    results = (fn(x) for x in items) if pool is None else pool.map(fn, items, chunksize=1)
+    out = []
+    t0 = time.perf_counter()
+    for i, r in enumerate(results, 1):
+        out.append(r)
+        if what:
+            which = f" ({describe(items[i - 1])})" if describe is not None else ""
+            progress(f"{what} {i}/{len(items)}{which}, {time.perf_counter() - t0:.0f} s")
+    return out
 
 
 def _pass_job(args):
@@ -585,8 +587,15 @@ def run_fleet(opt: FleetOptions, out=None) -> FleetReport:
         cal, cal_path = calibrate(opt, pool, work)
         t_cal = time.perf_counter() - t_wall
         specs = schedule(opt)
-        results = _map(pool, _pass_job, [(s, opt) for s in specs])
+        results = _map(
+            pool,
+            _pass_job,
+            [(s, opt) for s in specs],
+            "pass simulated and replayed",
+            lambda job: f"{job[0].vehicle_id} at the {job[0].place}",
+        )
         t_sim = time.perf_counter() - t_wall - t_cal
+        progress(f"fusing the {len(results)} passes' messages and scoring them")
         report = fuse_and_score(results, cal, opt, work)
     finally:
         if pool is not None:
@@ -704,60 +713,6 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
     if kept is not None:
         L.append(f"kept in {kept}: calibration.json, fusion.sqlite, map.geojson")
     return L
-
-
-def add_arguments(p) -> None:
-    """The simulation's options (shared with `parkagent fuse --simulate`)."""
-    d = FleetOptions()
-    p.add_argument("--seed", type=int, default=d.seed, help=f"world seed (default {d.seed})")
-    p.add_argument("--hours", type=float, default=d.hours, help=f"default {d.hours:g}")
-    p.add_argument("--cars", type=int, default=d.cars, help=f"probe cars (default {d.cars})")
-    p.add_argument(
-        "--pass-interval",
-        type=float,
-        default=d.pass_interval_min,
-        metavar="MIN",
-        help=f"mean minutes between passes of a place (default {d.pass_interval_min:g})",
-    )
-    p.add_argument("--turnover-lot", type=float, default=d.turnover_per_h["lot"], metavar="R")
-    p.add_argument("--turnover-street", type=float, default=d.turnover_per_h["street"], metavar="R")
-    p.add_argument(
-        "--calibration-trips",
-        type=int,
-        default=d.calibration_trips,
-        metavar="N",
-        help=f"independent trips per place to calibrate from (default {d.calibration_trips})",
-    )
-    p.add_argument("--jobs", type=int, default=0, help="parallel trips (default: CPU count)")
-    p.add_argument("--sim-dir", metavar="DIR", help="keep calibration, database and map here")
-
-
-def options_from_args(args) -> FleetOptions:
-    for name, lo, hi in (("hours", 0.1, 24.0), ("pass_interval", 1.0, 600.0)):
-        v = getattr(args, name)
-        if not lo <= v <= hi:
-            raise ValueError(f"--{name.replace('_', '-')} must be in {lo:g}..{hi:g}")
-    if not 1 <= args.cars <= 1000:
-        raise ValueError("--cars must be in 1..1000")
-    if not 0 <= args.calibration_trips <= 50:
-        raise ValueError("--calibration-trips must be in 0..50")
-    for v in (args.turnover_lot, args.turnover_street):
-        if not 0.0 < v <= 60.0:
-            raise ValueError("--turnover-* must be in (0, 60] per stall-hour")
-    cal = getattr(args, "calibration", None)
-    if cal is None and args.calibration_trips == 0:
-        raise ValueError("--calibration-trips 0 needs --calibration FILE")
-    return FleetOptions(
-        seed=args.seed,
-        hours=args.hours,
-        cars=args.cars,
-        pass_interval_min=args.pass_interval,
-        turnover_per_h={"lot": args.turnover_lot, "street": args.turnover_street},
-        calibration_trips=args.calibration_trips,
-        calibration=Path(cal) if cal else None,
-        jobs=max(args.jobs, 0),
-        work_dir=Path(args.sim_dir) if args.sim_dir else None,
-    )
 
 
 def run_from_args(args) -> int:
