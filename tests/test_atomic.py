@@ -37,3 +37,30 @@ def test_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert p.read_bytes() == b"old"
     assert sorted(os.listdir(tmp_path)) == ["state"]  # nor half a temporary
+
+
+def test_atomic_output_replaces_only_on_success(tmp_path):
+    import pytest
+
+    from agent.io.atomic import atomic_output
+
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError), atomic_output(target) as f:
+        f.write(b"half a ")
+        raise RuntimeError("the run failed")
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]  # no temporary left
+    with atomic_output(target) as f:
+        f.write(b"new and whole")
+    assert target.read_bytes() == b"new and whole"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+    assert target.stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    import os
+
+    m = os.umask(0)
+    os.umask(m)
+    return m

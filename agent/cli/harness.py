@@ -173,7 +173,10 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_ENV
     print(report.text, flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(report.data, indent=1, default=str) + "\n")
+        from agent.io.atomic import write_atomic
+
+        data = json.dumps(report.data, indent=1, default=str) + "\n"
+        write_atomic(Path(args.json), data.encode(), fsync=False)
     return EXIT_PASS if report.passed else EXIT_FAIL
 
 

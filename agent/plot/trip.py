@@ -117,8 +117,7 @@ def draw(
         ax = fig.subplots()
         ax.text(0.5, 0.5, "no segment with a GPS track", ha="center", va="center")
         ax.set_axis_off()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=DPI)
+        _save(fig, path)
         return path
 
     # Stalls in each strip's frame, the lateral extent of a panel from what it shows.
@@ -264,9 +263,19 @@ def draw(
             0.99, 0.005, f"first {MAX_PANELS} strips only", ha="right", fontsize=7, color="0.4"
         )
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
+    _save(fig, path)
     return path
+
+
+def _save(fig, path: Path) -> None:
+    """Written under a temporary name and renamed when complete: a failed plot leaves an
+    older picture as it was."""
+    from agent.io.atomic import atomic_output
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    with atomic_output(path) as f:
+        fig.savefig(f, dpi=DPI, format=fmt)
 
 
 def strip_length(lengths_m: list[float]) -> float:
