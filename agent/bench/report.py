@@ -176,7 +176,7 @@ def section_clustering(cfg: BenchConfig, settings: ChildSettings, rep: Report) -
         if n in speedups:
             x, how = speedups[n]
             rep.target(
-                f"issue 4 item 1: mean-shift >= {need:,.0f}x scikit-learn at {n:,} points",
+                f"mean-shift >= {need:,.0f}x scikit-learn at {n:,} points",
                 x >= need,
                 f"{_fmt_x(x, approx=how == 'estimated')} ({how})",
             )

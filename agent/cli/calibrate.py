@@ -92,6 +92,7 @@ def _edges(text: str | None, default: tuple[float, ...]) -> tuple[float, ...] | 
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.cli.progress import replay_progress
     from agent.errors import SkipCounter
     from agent.evaluate import evaluate_messages
     from agent.fusion.calibration import (
@@ -146,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         if files.map is not None:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
-        messages = replay_trip(files).messages
+        messages = replay_trip(files, progress=replay_progress(files)).messages
         truth = load_truth(files.truth)
         ev = evaluate_messages(messages, truth, kinds)
         merge_counts(counts, ev.by_kind)

@@ -48,6 +48,7 @@ def trip_passed_stalls(files) -> frozenset[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.cli.progress import replay_progress
     from agent.errors import SkipCounter
     from agent.evaluate import evaluate_messages, format_table, to_json
     from agent.io.stallmap import load_stall_map
@@ -69,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
         messages = (
-            read_occupancy_messages(args.messages) if args.messages else replay_trip(files).messages
+            read_occupancy_messages(args.messages)
+            if args.messages
+            else replay_trip(files, progress=replay_progress(files)).messages
         )
         passed = None
         if truth.passed is None and files.map is not None:

@@ -113,6 +113,7 @@ class Signing:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.cli.progress import replay_progress
     from agent.io.atomic import atomic_output
     from agent.messages import MessageWriter
     from agent.replay import replay_trip
@@ -176,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
                     vehicle=vehicle,
                     seq_start=seq,
                     seq_source=seq_source,
-                    progress=_progress(files),
+                    progress=replay_progress(files),
                 )
                 elapsed = time.perf_counter() - t0
             seq += len(result.messages)
@@ -206,23 +207,3 @@ def _open_out(path: Path, atomic_output):
             yield stream
     except OSError as e:
         raise InputError(path, f"cannot write: {e.strerror or e}") from None
-
-
-def _progress(files):
-    """Progress on stderr for a person at a terminal, by the share of the radar log read."""
-    if not sys.stderr.isatty():
-        return None
-    try:
-        size = files.radar.stat().st_size
-    except OSError:
-        return None
-    # A candump line is about 40 bytes: enough for a rough percentage.
-    est_frames = max(1, size // 40)
-
-    def show(frames: int) -> None:
-        pct = min(99, 100 * frames // est_frames)
-        print(f"\r  {files.name}: {pct:3d}% ({frames} frames)", end="", file=sys.stderr)
-        if pct >= 99:
-            print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
-
-    return show
