@@ -3,7 +3,7 @@
 # once under QEMU (virtme-ng, host root shared read-only over 9p), bring up vcan0 inside, run
 # one command, hand back its stdout, stderr and exit code.
 #
-#   tests/vcan/run_vm_tests.sh                    # pytest tests/vcan -q -n CPUS, in the VM
+#   tests/vcan/run_vm_tests.sh                    # pytest tests/vcan -q, in the VM
 #   tests/vcan/run_vm_tests.sh -x -k smoke tests/vcan   # other pytest arguments
 #   tests/vcan/run_vm_tests.sh --exec 'candump -n 1 vcan0 & cansend vcan0 123#00; wait'
 #
@@ -44,10 +44,12 @@ if [ "${1:-}" = --exec ]; then
     }
     shell_cmd=$2
 else
-    # By default the slow daemon tests run in parallel, one module per worker (each worker
-    # on its own vcan interface: tests/vcan/conftest.py), as many workers as vCPUs: most of
-    # their time is spent waiting for a trip played at its recorded pace.
-    [ $# -gt 0 ] || set -- tests/vcan -q -n "$cpus" --dist loadfile
+    # One process, the tests in order: the daemon-heavy modules start their daemon early
+    # (conftest.py's prestart) so its minute of imports overlaps the tests before them.
+    # pytest-xdist works too (-n 2 --dist loadfile: each worker on its own vcan interface),
+    # but under software emulation on a shared 2-core host two workers made the run slower
+    # (990 s against 870 s) and starved a daemon's start past 400 s.
+    [ $# -gt 0 ] || set -- tests/vcan -q
     py=$repo/.venv/bin/python
     [ -x "$py" ] || {
         say "no $py: create the project venv first"
