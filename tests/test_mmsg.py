@@ -63,7 +63,12 @@ def test_frames_and_stamps_in_order(pair):
     assert got == [frame(i) for i in range(300)]
     st = np.concatenate(stamps)
     t = st[:, 0] + st[:, 1] * 1e-9
-    assert (np.diff(t) >= 0).all() and abs(t[0] - t0) < 60.0
+    # Each datagram's own kernel receive time (seconds and nanoseconds parsed apart): within
+    # the run, and in order but for the microseconds a loaded machine's loopback may swap
+    # (the stamp is taken on the CPU that queued the datagram).
+    assert (st[:, 1] >= 0).all() and (st[:, 1] < 1_000_000_000).all()
+    assert t0 - 1.0 <= t.min() and t.max() <= time.time() + 1.0
+    assert (np.diff(t) >= -1e-3).all()
     assert m.recv(128)[0] == 0  # empty: EAGAIN is no error
 
 
