@@ -9,10 +9,10 @@ may run tens of seconds behind the bus.
    keeps running, counts it, receives again;
 2. vcan0 deleted and re-created: the old socket is deaf for good, so the reader reopens;
 3. error frames (bus-off, controller RX overflow, restarted) injected: counted, in STATUS;
-4. the pilot trip with its GPS, once the daemon has caught up; the GPS unplugged (pty
-   closed) once the first segment has points, and plugged back (a new pty behind the same
-   path) once the daemon said it was lost: the loss closes the open segment (message 1),
-   the reader reopens the device;
+4. the pilot trip with its GPS (played at half its pace, PARKAGENT_FAULTS_RATE), once the
+   daemon has caught up; the GPS unplugged (pty closed) once the first segment has points,
+   and plugged back (a new pty behind the same path) once the daemon said it was lost: the
+   loss closes the open segment (message 1), the reader reopens the device;
 5. SIGTERM once the second segment has points: exit 0, its message is in the spool, the
    faults are reported on exit.
 """
@@ -39,11 +39,13 @@ from agent.cli.harness import (
     gps_schedule,
     load_frames,
     radar_frames,
+    stretch_trip,
 )
 from agent.errors import SkipCounter
 from agent.io.nmealog import read_nmea_log
 from agent.pipeline import FrontEnd
 from agent.sinks.spool import read_spool
+from agent.trip import find_trip
 from agent.vehicle import load_vehicle
 
 pytestmark = pytest.mark.vcan
@@ -53,6 +55,7 @@ GPS_LOSS_S = 1.5
 # Limits on what the daemon reports, generous for a loaded machine's VM: the daemon judges
 # GPS loss only once it has caught up with its input, which may take tens of seconds there.
 REPORT_S = 90.0
+TRIP_RATE = float(os.environ.get("PARKAGENT_FAULTS_RATE", "0.5"))
 CATCH_UP_S = 180.0
 BUSOFF = "20000040#0000000000000000"
 RX_OVERFLOW = "20000004#0001000000000000"
@@ -83,9 +86,15 @@ class Scenario:
         self.tmp = tmp
         self.pty = PtyGps(tmp / "gps")
         self.state = tmp / "state"
-        self.frames = radar_frames(PILOT / "radar.log")
-        self.schedule = gps_schedule(PILOT / "gps.nmea", float(self.frames.t[0]))
-        self.fixes = read_nmea_log(PILOT / "gps.nmea", SkipCounter())
+        # The trip time-stretched (the harness's --rate): the daemon must keep up with the
+        # bus for the GPS-loss rule to be judged at all (it holds off while behind), and in
+        # the VM on a loaded host it does not at the recorded pace.
+        trip = find_trip(PILOT)
+        if TRIP_RATE != 1.0:
+            trip = stretch_trip(trip, TRIP_RATE, tmp / "trip")
+        self.frames = radar_frames(trip.radar)
+        self.schedule = gps_schedule(trip.gps, float(self.frames.t[0]))
+        self.fixes = read_nmea_log(trip.gps, SkipCounter())
         argv = daemon_argv(
             vcan, self.pty.link, self.state, PILOT / "vehicle.toml", PILOT / "map.geojson",
             tmp / "stats.json", extra=["--gps-loss", str(GPS_LOSS_S), "--status-interval", "0.5"],
@@ -127,7 +136,9 @@ class Scenario:
     def trip_running(self, what: str) -> None:
         if not self.player.is_alive():
             pytest.fail(
-                f"the 47 s trip ended before {what}: the daemon ran too far behind the bus\n"
+                f"the trip ({47 / TRIP_RATE:.0f} s) ended before {what}: the daemon ran too far "
+                f"behind the bus (by {self.stats().get('radar_lag_s')} s at the end; "
+                f"PARKAGENT_FAULTS_RATE={TRIP_RATE:g} plays it slower)\n"
                 f"{self.daemon.tail()}"
             )
 
