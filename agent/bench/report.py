@@ -210,10 +210,10 @@ def section_replay(
         "baseline (python-can LogReader, cantools per frame, pynmea2, scikit-learn MeanShift "
         "and SVC(kernel='linear'); the agent's segmenting and matching)"
     )
+    runs = "one run a trip" if cfg.quick else "the agent's best of 3 runs on trips under 5 minutes"
     rep.line(
         "    processing time = the child's CPU time (wall clock in brackets: on a shared "
-        "machine it also holds other processes' turns); the agent's best of 3 runs on trips "
-        "under 5 minutes"
+        f"machine it also holds other processes' turns); {runs}"
     )
     rep.line(
         f"    the baseline is capped at {cfg.limit_s:g} s of CPU per trip (checked each second "
