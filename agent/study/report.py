@@ -398,11 +398,13 @@ def write_report(R) -> Path:
         _params_section(R),
         "",
     ]
+    from agent.io.atomic import write_atomic
+
+    # whole or not at all: a study that fails leaves the last report as it was
     path = out / "report.md"
-    path.write_text("\n".join(md), encoding="utf-8")
-    (out / "results.json").write_text(
-        json.dumps(results_json(R), indent=1, default=float) + "\n", encoding="utf-8"
-    )
+    results = json.dumps(results_json(R), indent=1, default=float) + "\n"
+    write_atomic(out / "results.json", results.encode("utf-8"), fsync=False)
+    write_atomic(path, "\n".join(md).encode("utf-8"), fsync=False)
     return path
 
 
