@@ -75,19 +75,14 @@ def add_parser(sub) -> None:
 
 def parse_time(text: str, flag: str) -> float:
     """Epoch seconds, or an ISO 8601 date or time (UTC unless it has an offset)."""
-    try:
-        return float(text)
-    except ValueError:
-        pass
-    try:
-        t = datetime.fromisoformat(text.replace("Z", "+00:00"))
-    except ValueError:
+    from agent.cli.times import parse_utc
+
+    t = parse_utc(text)
+    if t is None:
         raise InputError(
             None, f"{flag} {text!r}: give epoch seconds or ISO 8601 (2024-05-14T14:00:00Z)"
-        ) from None
-    if t.tzinfo is None:
-        t = t.replace(tzinfo=UTC)
-    return t.timestamp()
+        )
+    return t
 
 
 def read_all(paths: list[str]) -> list[tuple[str, dict]]:

@@ -6,7 +6,6 @@ import argparse
 import sys
 import textwrap
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 # The scene overrides' help (argparse lists them with the options).
@@ -99,21 +98,10 @@ def _usage(msg: str) -> int:
 
 
 def _parse_start(text: str | None) -> float | None:
+    from agent.cli.times import parse_utc
     from agent.sim.scenes import DEFAULT_T0
 
-    if text is None:
-        return DEFAULT_T0
-    try:
-        return float(text)
-    except ValueError:
-        pass
-    try:
-        dt = datetime.fromisoformat(text.replace("Z", "+00:00"))
-    except ValueError:
-        return None
-    if dt.tzinfo is None:
-        dt = dt.replace(tzinfo=UTC)
-    return dt.timestamp()
+    return DEFAULT_T0 if text is None else parse_utc(text)
 
 
 def run(args: argparse.Namespace) -> int:
