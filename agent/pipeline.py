@@ -302,10 +302,16 @@ class Pipeline:
         projection: UtmProjection | None = None,
         keep_results: bool = False,
         mean_shift=None,
+        seq_source: Callable[[], int] | None = None,
     ):
         self.front = FrontEnd(vehicle, projection, segmenter_params)
         self.processor = SegmentProcessor(
-            vehicle, stall_map, detect_params, seq_start, mean_shift=mean_shift
+            vehicle,
+            stall_map,
+            detect_params,
+            seq_start,
+            seq_source=seq_source,
+            mean_shift=mean_shift,
         )
         self.emit = emit
         self.keep_results = keep_results

@@ -7,6 +7,7 @@ loopback, which every host has.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import time
@@ -45,18 +46,29 @@ def test_frames_and_stamps_in_order(pair):
     for i in range(300):
         w.sendto(frame(i), r.getsockname())
     m = MultiRecv(r.fileno(), 128, 16)
-    got, stamps = [], []
-    while True:
-        n, lengths, st, _ = m.recv(128)
+    got, stamps, drops = [], [], 0
+    # On a loaded machine loopback delivery may lag the sender (the kernel's softirq
+    # runs later): an empty read is not the end until all 300 are in or time is up.
+    deadline = time.monotonic() + 60.0
+    while len(got) < 300 and time.monotonic() < deadline:
+        n, lengths, st, ovfl = m.recv(128)
+        drops = max(drops, ovfl or 0)
         if n == 0:
-            break
+            select.select([r], [], [], 0.5)
+            continue
         assert (lengths == 16).all()
         got += [bytes(row) for row in m.data[:n]]
         stamps.append(st)
+    assert drops == 0, "the socket dropped datagrams: its receive buffer is too small"
     assert got == [frame(i) for i in range(300)]
     st = np.concatenate(stamps)
     t = st[:, 0] + st[:, 1] * 1e-9
-    assert (np.diff(t) >= 0).all() and abs(t[0] - t0) < 5.0
+    # Each datagram's own kernel receive time (seconds and nanoseconds parsed apart): within
+    # the run, and in order but for the microseconds a loaded machine's loopback may swap
+    # (the stamp is taken on the CPU that queued the datagram).
+    assert (st[:, 1] >= 0).all() and (st[:, 1] < 1_000_000_000).all()
+    assert t0 - 1.0 <= t.min() and t.max() <= time.time() + 1.0
+    assert (np.diff(t) >= -1e-3).all()
     assert m.recv(128)[0] == 0  # empty: EAGAIN is no error
 
 

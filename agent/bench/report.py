@@ -178,7 +178,7 @@ def section_clustering(cfg: BenchConfig, settings: ChildSettings, rep: Report) -
         if n in speedups:
             x, how = speedups[n]
             rep.target(
-                f"issue 4 item 1: mean-shift >= {need:,.0f}x scikit-learn at {n:,} points",
+                f"mean-shift >= {need:,.0f}x scikit-learn at {n:,} points",
                 x >= need,
                 f"{_fmt_x(x, approx=how == 'estimated')} ({how})",
             )
@@ -212,10 +212,10 @@ def section_replay(
         "baseline (python-can LogReader, cantools per frame, pynmea2, scikit-learn MeanShift "
         "and SVC(kernel='linear'); the agent's segmenting and matching)"
     )
+    runs = "one run a trip" if cfg.quick else "the agent's best of 3 runs on trips under 5 minutes"
     rep.line(
         "    processing time = the child's CPU time (wall clock in brackets: on a shared "
-        "machine it also holds other processes' turns); the agent's best of 3 runs on trips "
-        "under 5 minutes"
+        f"machine it also holds other processes' turns); {runs}"
     )
     rep.line(
         f"    the baseline is capped at {cfg.limit_s:g} s of CPU per trip (checked each second "
@@ -389,17 +389,18 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         # the resampled segments one by one: a slow pass's (thinned) and one at speed
         label = labels.get(trip, trip)
         sel = [x for x in samples if x["reason"] == "densified" and x.get("trip") == trip]
-        row(f"50k, {label}"[:16], sel)
+        # labelled with the size it was resampled to (5,000 in a quick run, not "50k")
+        row(f"{n_max // 1000}k, {label}"[:16], sel)
     w = latency.summarize(samples)
     c = latency.summarize(samples, key="cpu_s")
     if w["n"]:
-        row("all <= 50,000", samples)
+        row(f"all <= {n_max:,}", samples)
         rep.line(
             f"    ({w['n']} messages from segments of {w['points_min']:,} to "
             f"{w['points_max']:,} points)"
         )
     rep.target(
-        "latency p95 <= 200 ms, segments up to 50,000 points (worker CPU time)",
+        f"latency p95 <= 200 ms, segments up to {n_max:,} points (worker CPU time)",
         c.get("pass"),
         f"p95 {_fmt_s(c.get('p95_s'))} CPU, {_fmt_s(w.get('p95_s'))} wall; "
         f"p50 {_fmt_s(c.get('p50_s'))} CPU",

@@ -19,7 +19,9 @@ def add_parser(sub) -> None:
             "segment and per trip. Replays the trip first when no messages are given."
         ),
     )
-    p.add_argument("trips", nargs="+", metavar="TRIP_DIR")
+    p.add_argument(
+        "trips", nargs="+", metavar="TRIP_DIR", help="trip directories with a truth.json"
+    )
     p.add_argument("--messages", metavar="FILE", help="messages (msgpack or JSON Lines)")
     p.add_argument("--truth", metavar="FILE", help="truth file instead of the trip's")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -57,11 +59,12 @@ def trip_passed_stalls(files) -> frozenset[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.cli.progress import replay_progress
     from agent.errors import SkipCounter
     from agent.evaluate import evaluate_messages, format_table, to_json
     from agent.io.stallmap import load_stall_map
     from agent.io.truth import load_truth
-    from agent.messages import read_messages
+    from agent.messages import read_occupancy_messages
     from agent.replay import replay_trip
     from agent.trip import find_trip
 
@@ -79,7 +82,11 @@ def run(args: argparse.Namespace) -> int:
         if files.map is not None:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
-        messages = read_messages(args.messages) if args.messages else replay_trip(files).messages
+        messages = (
+            read_occupancy_messages(args.messages)
+            if args.messages
+            else replay_trip(files, progress=replay_progress(files)).messages
+        )
         passed = None
         if truth.passed is None and files.map is not None:
             passed = trip_passed_stalls(files)

@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
             "per lot or street."
         ),
     )
-    p.add_argument("trip", metavar="TRIP_DIR", nargs="?")
+    p.add_argument("trip", metavar="TRIP_DIR", nargs="?", help="the trip directory to draw")
     p.add_argument("--fused", metavar="MAP", help="draw this fused map (GeoJSON) instead of a trip")
     p.add_argument("--messages", metavar="FILE", help="messages (msgpack or JSON Lines) to draw")
     p.add_argument("--out", metavar="PNG", help="the picture to write (default out/<trip>.png)")
@@ -38,7 +38,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         import matplotlib  # noqa: F401
     except ModuleNotFoundError:
-        print("parkagent: plot needs matplotlib (pip install 'parkagent[study]')", file=sys.stderr)
+        # matplotlib is one of parkagent's own dependencies: a broken install
+        print(
+            "parkagent: plot needs matplotlib, which this install lacks: reinstall parkagent "
+            "(pip install . in a clone of the repository)",
+            file=sys.stderr,
+        )
         return 1
     if args.fused:
         return _plot_fused(args)

@@ -6,11 +6,11 @@ import argparse
 import queue
 import signal
 import threading
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from agent.errors import InputError
+from agent.signing import message_signer
 
 if TYPE_CHECKING:
     from agent.sinks.ownmap import OwnMapSink
@@ -39,6 +39,13 @@ def add_parser(sub) -> None:
     p.add_argument("--baud", type=int, metavar="N", help="serial baud rate (e.g. 4800..115200)")
     p.add_argument("--gpsd", metavar="HOST:PORT", help="read TPV reports from gpsd instead")
     p.add_argument("--no-gps", action="store_true", help="no GPS source (tests)")
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="keep retrying a CAN interface or GPS device that cannot be opened at start "
+        "(the systemd unit does: at boot a USB receiver may come later); without it, "
+        "exit status 2 at once",
+    )
     p.add_argument(
         "--gps-loss", type=float, metavar="S", help="seconds without a fix that close a segment"
     )
@@ -120,22 +127,6 @@ def apply_flags(cfg, args: argparse.Namespace):
         sinks["spool"] = False
     cfg.sinks = sinks
     return cfg
-
-
-def message_signer(key_file: Path, vehicle_id: str) -> Callable[[dict], dict]:
-    """The HMAC signer for this vehicle's messages, from a key file in the fusion service's
-    format (agent/fusion/auth.py): the entry under the vehicle's own id. A key file without
-    it is refused at start rather than sending messages the service would reject."""
-    from agent.fusion.auth import load_keys, sign
-
-    keys = load_keys(key_file)
-    if vehicle_id not in keys:
-        raise InputError(
-            key_file,
-            f"no key for vehicle {vehicle_id!r} (has: {', '.join(sorted(keys)) or 'none'})",
-        )
-    key = keys[vehicle_id]
-    return lambda msg: sign(msg, key)
 
 
 def own_map_sink(cfg, state_dir: Path, spool_dir: Path, calibration, stall_map) -> OwnMapSink:
@@ -244,6 +235,7 @@ def run(args: argparse.Namespace) -> int:
             stats_path=args.stats_json,
             stop_event=stop,
             status_event=status_event,
+            require_open=not args.wait,
         )
     except BaseException:
         sinks.close()
