@@ -64,8 +64,8 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         assert "(~" in row and row.rstrip().endswith("-"), row
     else:
         assert "ARI 1.000" in row, row
-    # the resampled segment's row is labelled with its real size (5,000 points in --quick)
-    assert any(ln.strip().startswith("5k, pilot") for ln in out.splitlines()), out
+    # the resampled segment's row is labelled with its real size (10,000 points in --quick)
+    assert any(ln.strip().startswith("10k, pilot") for ln in out.splitlines()), out
     assert not any(ln.strip().startswith("50k") for ln in out.splitlines())
     # the baseline's stall states on the pilot trip: compared, and the same as ours
     pilot = next(ln for ln in out.splitlines() if ln.strip().startswith("pilot (shipped)"))

@@ -344,8 +344,8 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         pilot = [t for t in shipped if t.name == "pilot"] or shipped[:1]
         trips = pilot
         live = pilot[0] if pilot else None
-        n_max, repeats = 5_000, 1
-        rep.line("    quick: the pilot trip's segment, and it resampled to 5,000 points")
+        n_max, repeats = 10_000, 1
+        rep.line("    quick: the pilot trip's segment, and it resampled to 10,000 points")
     else:
         t10 = simulated_trip(SimSpec("long", seed=1, duration_s=600, label="10min"), cfg.work_dir)
         slow = simulated_trip(
@@ -389,7 +389,7 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         # the resampled segments one by one: a slow pass's (thinned) and one at speed
         label = labels.get(trip, trip)
         sel = [x for x in samples if x["reason"] == "densified" and x.get("trip") == trip]
-        # labelled with the size it was resampled to (5,000 in a quick run, not "50k")
+        # labelled with the size it was resampled to (10,000 in a quick run, not "50k")
         row(f"{n_max // 1000}k, {label}"[:16], sel)
     w = latency.summarize(samples)
     c = latency.summarize(samples, key="cpu_s")
