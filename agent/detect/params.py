@@ -160,6 +160,9 @@ class RegistrationParams:
     # face are no car's face (an island's lamp post, a hedge): left out. With drop_spots,
     # clusters of a spot's spread too (off: a split also leaves short pieces of faces).
     max_depth_m: float = 1.5
+    # Of a parallel row, deeper than a car is wide (its ends seen at a slant reach across
+    # it) behind the row's faces: the kerb's frontage, a hedge, a wall 1-4 m behind it.
+    max_depth_parallel_m: float = 2.2
     drop_spots: bool = False
     # A standing probe's repeats say no more than one cycle: a point weighs
     # min(1, probe speed / this).

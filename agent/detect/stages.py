@@ -634,9 +634,10 @@ def _registration_points(ctx: SegmentContext) -> np.ndarray:
             continue
         row_face = float(np.percentile(np.abs(l_pt[on_side]), cp.face_percentile))
         # A car facing the aisle with its nose or tail shows its bumper, deeper returns
-        # only from its flank at a slant. A parallel car shows its flank, and its ends, the
-        # kerb, the tree lawn behind are all within a few metres: nothing is cut there.
-        depth = rp.max_depth_m if ctx.rows[side].kind != "parallel" else 0.0
+        # only from its flank at a slant. A parallel car shows its flank, and its ends
+        # seen at a slant as deep as it is wide; behind that stand the kerb's frontage.
+        parallel = ctx.rows[side].kind == "parallel"
+        depth = rp.max_depth_parallel_m if parallel else rp.max_depth_m
         members = ctx.members[side]
         spread = grouped.percentiles(s_pt, members, [10, 90])
         nearest = grouped.percentiles(np.abs(l_pt), members, [cp.face_percentile])[:, 0]
