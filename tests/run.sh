@@ -19,7 +19,7 @@ if [ "${PARKAGENT_RUN_INSTALL:-1}" != 0 ]; then
     # (tests/test_fusion_page_browser.py)
     command -v chromium >/dev/null || need+=(chromium)
     command -v chromedriver >/dev/null || need+=(chromium-driver)
-    # a C compiler and Python's headers: the detection's compiled kernels (agent/detect/_kernels.c;
+    # a C compiler and Python's headers: the detection's compiled kernels (agent/car/detect/_kernels.c;
     # a test fails if the install could not build them)
     command -v gcc >/dev/null || need+=(gcc)
     [ -f "$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["include"])')/Python.h" ] ||
@@ -55,6 +55,7 @@ stage() {
 
 stage "ruff check" .venv/bin/ruff check agent tests dbc
 stage "ruff format" .venv/bin/ruff format --check agent tests dbc
+stage "import contracts" .venv/bin/lint-imports
 stage "pytest (host)" .venv/bin/pytest -q -m "not vcan"
 stage "pytest (real SocketCAN, inside a VM: tests/vcan)" bash tests/vcan/run_vm_tests.sh
 

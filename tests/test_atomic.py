@@ -1,4 +1,4 @@
-"""agent.io.atomic: a file replaced whole, or left as it was."""
+"""agent.model.atomic: a file replaced whole, or left as it was."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from agent.io.atomic import write_atomic
+from agent.model.atomic import write_atomic
 
 
 def test_replaces_whole_and_leaves_no_temporary(tmp_path):
@@ -42,7 +42,7 @@ def test_a_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
 def test_atomic_output_replaces_only_on_success(tmp_path):
     import pytest
 
-    from agent.io.atomic import atomic_output
+    from agent.model.atomic import atomic_output
 
     target = tmp_path / "out.bin"
     target.write_bytes(b"old")

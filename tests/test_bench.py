@@ -1,4 +1,4 @@
-"""agent.bench: `parkagent bench --quick` runs every section, the baseline pipeline agrees
+"""agent.lab.bench: `parkagent bench --quick` runs every section, the baseline pipeline agrees
 with the agent where both should be right, and the bench's helpers do what they say.
 No timing is asserted: the bench measures, the tests check that it measures the right thing."""
 
@@ -10,20 +10,20 @@ import os
 import numpy as np
 import pytest
 
-from agent.bench import clustering, latency, memory
-from agent.bench.baseline import (
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.cli.main import main
+from agent.lab.bench import clustering, latency, memory
+from agent.lab.bench.baseline import (
     FrameDecoder,
     SklearnMeanShift,
     baseline_params,
     replay_baseline,
     stall_states,
 )
-from agent.bench.proc import ChildSettings
-from agent.cli.main import main
-from agent.replay import replay_trip
-from agent.sim.scenes import SceneOptions
-from agent.sim.trip import simulate_to_dir
-from agent.trip import find_trip
+from agent.lab.bench.proc import ChildSettings
+from agent.lab.sim.scenes import SceneOptions
+from agent.lab.sim.trip import simulate_to_dir
 
 
 @pytest.fixture(scope="module")
@@ -101,12 +101,12 @@ def test_baseline_cap_stops_early(small_trip):
 
 def test_frame_decoder_matches_the_agents_decoder(small_trip):
     """Per-frame cantools decoding gives the agent's vectorised decoder's detections."""
-    from agent.can_frames import FrameBatch
-    from agent.errors import SkipCounter
-    from agent.io.canlog import read_can_log
-    from agent.radar.decoder import RadarDecoder
-    from agent.radar.profile import load_profile
-    from agent.vehicle import load_vehicle
+    from agent.car.can_frames import FrameBatch
+    from agent.car.io.canlog import read_can_log
+    from agent.car.radar.decoder import RadarDecoder
+    from agent.car.radar.profile import load_profile
+    from agent.model.errors import SkipCounter
+    from agent.model.vehicle import load_vehicle
 
     trip = find_trip(small_trip)
     veh = load_vehicle(trip.vehicle)
@@ -116,7 +116,7 @@ def test_frame_decoder_matches_the_agents_decoder(small_trip):
     a = [ours.push(frames), ours.flush()]
     fd = FrameDecoder(prof)
     b = [fd.push(frames), fd.flush()]
-    from agent.radar.detections import Detections
+    from agent.car.radar.detections import Detections
 
     a, b = Detections.concat(a), Detections.concat(b)
     assert len(a) == len(b) > 500
@@ -129,9 +129,9 @@ def test_frame_decoder_matches_the_agents_decoder(small_trip):
 
 
 def test_the_baseline_clusters_with_scikit_learn_injected():
-    import agent.detect.clustering as cl
-    from agent.detect.occupancy import detect_segment
-    from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
+    import agent.car.detect.clustering as cl
+    from agent.car.detect.occupancy import detect_segment
+    from agent.car.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 
     before = cl.mean_shift
     fn = SklearnMeanShift()

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.can_frames import CAN_EFF_FLAG, FrameBatch
-from agent.errors import InputError, SkipCounter
-from agent.io import canlog
-from agent.io.candump import format_candump, write_candump
-from agent.io.canlog import read_can_log
+from agent.car.can_frames import CAN_EFF_FLAG, FrameBatch
+from agent.car.io import canlog
+from agent.car.io.candump import format_candump, write_candump
+from agent.car.io.canlog import read_can_log
+from agent.model.errors import InputError, SkipCounter
 
 DATA = Path(__file__).resolve().parent / "data"
 CORPUS_LOG = DATA / "ars408" / "candump.log"

@@ -1,12 +1,12 @@
-"""agent.detect.clustering.persistent against a brute-force neighbour count."""
+"""agent.car.detect.clustering.persistent against a brute-force neighbour count."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.detect.clustering import persistent
-from agent.detect.params import ClusterParams
+from agent.car.detect.clustering import persistent
+from agent.car.detect.params import ClusterParams
 
 
 def persistent_reference(xy: np.ndarray, expected: float, face_m: float, params) -> np.ndarray:
@@ -62,8 +62,8 @@ def test_the_points_a_car_gives_follow_the_doppler_speed_not_the_fixes_wander():
     # speed) would grow by half and the expected count fall by a third.
     import dataclasses
 
-    from agent.detect.clustering import expected_points_per_car
-    from agent.detect.synthetic import Row, six_srr_vehicle, synth_segment
+    from agent.car.detect.clustering import expected_points_per_car
+    from agent.car.detect.synthetic import Row, six_srr_vehicle, synth_segment
 
     veh = six_srr_vehicle()
     seg = synth_segment([Row(1, "perpendicular", 10.0, 10, 2.5, [True] * 10, "A")], 0.0, 40.0)

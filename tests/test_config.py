@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from agent.car.config import AgentConfig, load_config, parse_config
 from agent.cli.run import apply_flags
-from agent.config import AgentConfig, load_config, parse_config
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "systemd" / "parkagent.toml.example"
@@ -42,7 +42,7 @@ def test_absolute_paths_and_gps_loss():
 
 def test_key_file_relative_to_the_config_and_a_key_file_without_our_id(tmp_path):
     from agent.cli.run import message_signer
-    from agent.fusion.auth import add_key, verify
+    from agent.model.auth import add_key, verify
 
     cfg = parse_config({"auth": {"key_file": "key.toml"}}, tmp_path / "agent.toml")
     assert cfg.key_file == tmp_path / "key.toml"

@@ -22,6 +22,9 @@ from pathlib import Path
 import can
 import pytest
 
+from agent.car.interfaces.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.sinks.spool import read_spool
 from agent.cli.harness import (
     DaemonProcess,
     GpsPlayer,
@@ -33,12 +36,9 @@ from agent.cli.harness import (
     radar_frames,
     slice_trip,
 )
-from agent.errors import SkipCounter
-from agent.fusion.auth import add_key, verify
-from agent.interfaces.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL
-from agent.io.nmealog import read_nmea_log
-from agent.sinks.spool import read_spool
-from agent.vehicle import load_vehicle
+from agent.model.auth import add_key, verify
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import load_vehicle
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"

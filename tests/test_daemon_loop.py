@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-import agent.daemon as daemon_mod
-from agent.can_frames import FrameBatch
+import agent.car.daemon as daemon_mod
+from agent.car.can_frames import FrameBatch
+from agent.car.daemon import Daemon, DaemonParts
+from agent.car.pipeline import FrontEnd
 from agent.cli.harness import radar_frames
-from agent.daemon import Daemon, DaemonParts
-from agent.pipeline import FrontEnd
-from agent.vehicle import load_vehicle
+from agent.model.vehicle import load_vehicle
 
 PILOT = Path(__file__).resolve().parents[1] / "replay_logs" / "pilot"
 

@@ -13,8 +13,8 @@ import can
 import numpy as np
 import pytest
 
-from agent.interfaces.serialgps import SerialGpsReader
-from agent.interfaces.socketcan import (
+from agent.car.interfaces.serialgps import SerialGpsReader
+from agent.car.interfaces.socketcan import (
     CAN_EFF_FLAG,
     CAN_ERR_BUSOFF,
     CAN_ERR_CRTL,

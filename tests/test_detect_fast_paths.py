@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from agent.detect import filters, grouped, registration, stallframe
-from agent.detect.pathframe import PathFrame
-from agent.detect.stallframe import stall_frames
-from agent.io.stallmap import StallMapUtm
-from agent.points import Poses
+from agent.car.detect import filters, grouped, registration, stallframe
+from agent.car.detect.pathframe import PathFrame
+from agent.car.detect.stallframe import stall_frames
+from agent.car.points import Poses
+from agent.model.stallmap import StallMapUtm
 
 
 def random_stalls(rng: np.random.Generator, n: int) -> StallMapUtm:

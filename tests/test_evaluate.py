@@ -1,5 +1,5 @@
-from agent.evaluate import evaluate_messages, format_table, to_json
-from agent.io.truth import parse_truth
+from agent.lab.evaluate import evaluate_messages, format_table, to_json
+from agent.lab.truth import parse_truth
 
 
 def msg(seq, t0, t1, stalls):
@@ -46,10 +46,10 @@ def test_unknown_stalls_are_counted_not_scored():
 def test_passed_stalls_from_geometry():
     import numpy as np
 
-    from agent.evaluate import passed_stalls
-    from agent.io.stallmap import StallMapUtm
-    from agent.points import Poses
-    from agent.vehicle import RadarProfileConfig, SensorMount, VehicleConfig
+    from agent.car.points import Poses
+    from agent.lab.evaluate import passed_stalls
+    from agent.model.stallmap import StallMapUtm
+    from agent.model.vehicle import RadarProfileConfig, SensorMount, VehicleConfig
 
     # One right-looking radar (yaw -90, 80 deg, 10 m), driving east along y = 0.
     veh = VehicleConfig("v", 0.0, 0.0, RadarProfileConfig(), (SensorMount(3, 0, -0.9, -90.0),))

@@ -2,7 +2,7 @@
 
 A radar tap on a real car also carries other ECUs' extended frames (J1939-style ids); one
 whose 29-bit id is 0x0000060A is a different frame from the radar's 11-bit Obj_0_Status
-0x60A. FrameBatch.can_id marks 29-bit frames with CAN_EFF_FLAG (agent.can_frames); these
+0x60A. FrameBatch.can_id marks 29-bit frames with CAN_EFF_FLAG (agent.car.can_frames); these
 tests follow the flag through every source (candump through both readers, .asc, raw
 SocketCAN records, the python-can live path), the candump writer (`parkagent record`), the
 profile's kernel filters and the decoder, on the real ARS408 recording.
@@ -20,15 +20,15 @@ import can
 import numpy as np
 import pytest
 
-from agent.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, FrameBatch, frame_key, split_key
-from agent.errors import SkipCounter
-from agent.io.candump import format_candump, write_candump
-from agent.io.canlog import read_can_log
-from agent.radar import decoder as dec
-from agent.radar.decoder import RadarDecoder
-from agent.radar.detections import Detections
-from agent.radar.profile import load_profile
-from agent.vehicle import RadarProfileConfig
+from agent.car.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, FrameBatch, frame_key, split_key
+from agent.car.io.candump import format_candump, write_candump
+from agent.car.io.canlog import read_can_log
+from agent.car.radar import decoder as dec
+from agent.car.radar.decoder import RadarDecoder
+from agent.car.radar.detections import Detections
+from agent.car.radar.profile import load_profile
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import RadarProfileConfig
 
 DATA = Path(__file__).resolve().parent / "data"
 CORPUS_LOG = DATA / "ars408" / "candump.log"
@@ -224,7 +224,7 @@ def _can_frame(can_id: int, data: bytes) -> bytes:
 
 
 def test_frames_from_raw_keeps_the_eff_flag(corpus, conti):
-    from agent.interfaces.socketcan import frames_from_raw
+    from agent.car.interfaces.socketcan import frames_from_raw
 
     base = corpus[0].take(slice(0, 400))
     recs, stamps, want_ids = [], [], []
@@ -261,7 +261,7 @@ def _collect(reader, n: int, q: queue.Queue) -> list[FrameBatch]:
 
 
 def test_python_can_reader_filters_and_records_29bit_frames(request, conti, tmp_path):
-    from agent.interfaces.socketcan import CanReader
+    from agent.car.interfaces.socketcan import CanReader
 
     channel = f"pa-ext-{request.node.name}"
     q_radar, q_all = queue.Queue(), queue.Queue()
@@ -319,7 +319,7 @@ BO_ 1547 TRACK_A_1: 8 RADAR
 
 
 def test_the_project_dbc_filters_11bit_frames_only(conti):
-    from agent.interfaces.socketcan import CanReader
+    from agent.car.interfaces.socketcan import CanReader
 
     ids = conti.can_ids()
     assert ids == [0x60A, 0x60B, 0x60C, 0x60D]
@@ -329,7 +329,7 @@ def test_the_project_dbc_filters_11bit_frames_only(conti):
 
 
 def test_extended_dbc_messages_match_only_29bit_frames(tmp_path):
-    from agent.interfaces.socketcan import CanReader
+    from agent.car.interfaces.socketcan import CanReader
 
     p = tmp_path / "ext.dbc"
     p.write_text(EXT_DBC)

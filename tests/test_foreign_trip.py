@@ -2,7 +2,7 @@
 occupancy right (issue 2: "another sensor mounting and count, plain NMEA logs, other stall
 sizes").
 
-The trip is written here, by a small writer that shares nothing with agent.sim: its own
+The trip is written here, by a small writer that shares nothing with agent.lab.sim: its own
 geometry (pyproj directly, another UTM zone and a true course), four radars with ids 2, 3,
 6 and 7 mounted unlike the simulator's six (front corners at +-60 degrees, side radars at
 +-90 with a 120 degree field of view and 15 m range), a 20 Hz radar cycle, cars as
@@ -23,13 +23,13 @@ import numpy as np
 import pytest
 from pyproj import Geod, Transformer
 
-from agent.evaluate import evaluate_messages
-from agent.io.candump import write_candump
-from agent.io.truth import load_truth
-from agent.radar.profile import load_profile
-from agent.replay import replay_trip
-from agent.trip import find_trip
-from agent.vehicle import RadarProfileConfig
+from agent.car.io.candump import write_candump
+from agent.car.radar.profile import load_profile
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.evaluate import evaluate_messages
+from agent.lab.truth import load_truth
+from agent.model.vehicle import RadarProfileConfig
 
 T0 = 1718000000.0  # 2024-06-10 06:13:20 UTC
 LAT0, LON0 = 48.1372, 11.5756  # Munich: UTM zone 32, far from the simulator's Ann Arbor

@@ -1,5 +1,5 @@
-"""Free-space evidence along the rays (agent.detect.freespace) and the stalls' own frames
-(agent.detect.stallframe): hand-built geometry with known answers."""
+"""Free-space evidence along the rays (agent.car.detect.freespace) and the stalls' own frames
+(agent.car.detect.stallframe): hand-built geometry with known answers."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from agent.detect import freespace, stallframe
-from agent.detect.pathframe import PathFrame
-from agent.detect.stallframe import stall_frames
-from agent.io.stallmap import StallMapUtm
-from agent.points import Poses
+from agent.car.detect import freespace, stallframe
+from agent.car.detect.pathframe import PathFrame
+from agent.car.detect.stallframe import stall_frames
+from agent.car.points import Poses
+from agent.model.stallmap import StallMapUtm
 
 # The probe drives along +x at y = 0; one perpendicular stall on its left, 2.6 m wide,
 # 5.5 m deep, its front line 3.5 m off the path.

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.can_frames import FrameBatch
+from agent.car.can_frames import FrameBatch
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.pipeline import FrontEnd
+from agent.car.replay import fixes_time_key
 from agent.cli.harness import radar_frames
-from agent.errors import SkipCounter
-from agent.io.nmealog import read_nmea_log
-from agent.pipeline import FrontEnd
-from agent.replay import fixes_time_key
-from agent.vehicle import load_vehicle
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import load_vehicle
 
 LOT = Path(__file__).resolve().parents[1] / "replay_logs" / "lot"
 

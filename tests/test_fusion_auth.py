@@ -11,8 +11,7 @@ import struct
 import msgpack
 import pytest
 
-from agent.errors import InputError
-from agent.fusion.auth import (
+from agent.model.auth import (
     add_key,
     canonical_bytes,
     load_keys,
@@ -20,6 +19,7 @@ from agent.fusion.auth import (
     signature,
     verify,
 )
+from agent.model.errors import InputError
 
 KEY = bytes(range(32))
 

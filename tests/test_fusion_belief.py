@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.fusion.belief import (
+from agent.model.belief import (
     P_MAX,
     Belief,
     BeliefMap,

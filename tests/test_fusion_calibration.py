@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 
 from agent.cli.main import main
-from agent.errors import InputError
-from agent.fusion.calibration import (
+from agent.model.calibration import (
     calibration_from_counts,
     counts_from_evaluate_json,
     load_calibration,
     write_calibration,
 )
+from agent.model.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 COUNTS = {

@@ -1,14 +1,13 @@
 """The many-cars simulation's parts, fast: the world of arrivals and departures, the pass
 schedule, the pass scene, and the scoring of the fused map (the full run is
-`python -m agent.sim.fleet`, minutes)."""
+`python -m agent.lab.sim.fleet`, minutes)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.fusion.calibration import calibration_from_counts
-from agent.sim.fleet import (
+from agent.lab.sim.fleet import (
     FleetOptions,
     PassResult,
     build_world,
@@ -17,7 +16,8 @@ from agent.sim.fleet import (
     passed_at,
     schedule,
 )
-from agent.sim.world import KIND_CAR, KIND_MOTORCYCLE, is_vehicle
+from agent.lab.sim.world import KIND_CAR, KIND_MOTORCYCLE, is_vehicle
+from agent.model.calibration import calibration_from_counts
 
 OPT = FleetOptions(seed=4, hours=2.0, cars=3, pass_interval_min=15.0)
 
@@ -53,7 +53,7 @@ def test_the_world_has_a_car_for_each_occupied_interval_inside_its_stall():
 def test_the_world_keeps_the_places_background_and_parks_its_vehicle_mix():
     from dataclasses import replace
 
-    from agent.sim.world import EXTENDED_KINDS
+    from agent.lab.sim.world import EXTENDED_KINDS
 
     w = build_world("lot", OPT)
     o = w.objects
@@ -175,7 +175,7 @@ def test_scoring_counts_single_pass_errors(tmp_path):
 
 
 def test_passed_at_is_the_closest_approach_within_the_segment():
-    from agent.sim.world import Stall
+    from agent.lab.sim.world import Stall
 
     square = np.array([[2.5, 4.0], [3.5, 4.0], [3.5, 6.0], [2.5, 6.0]])
     st = Stall("A-001", "perpendicular", square)
@@ -213,7 +213,7 @@ def test_scoring_against_the_truth_when_the_probe_passed(tmp_path):
 
 
 def test_every_pass_gets_a_progress_line(capsys):
-    from agent.sim.fleet import _map
+    from agent.lab.sim.fleet import _map
 
     out = _map(None, lambda x: x * 2, [1, 2, 3], "pass", lambda x: f"car {x}")
     assert out == [2, 4, 6]

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from agent.errors import SkipCounter
-from agent.fusion.belief import BeliefMap
-from agent.fusion.calibration import calibration_from_counts
-from agent.fusion.geojson import build_geojson, rows_from_beliefs, write_geojson
-from agent.io.stallmap import load_stall_map
+from agent.model.belief import BeliefMap
+from agent.model.calibration import calibration_from_counts
+from agent.model.errors import SkipCounter
+from agent.model.geojson import build_geojson, rows_from_beliefs, write_geojson
+from agent.model.stallmap import load_stall_map
 
 REPO = Path(__file__).resolve().parents[1]
 T = 1_715_695_200.0

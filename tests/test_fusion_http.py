@@ -18,13 +18,13 @@ from pathlib import Path
 import pytest
 from fusion_by_hand import CALIBRATION, PRIOR, by_hand
 
-from agent.errors import SkipCounter
-from agent.fusion import http as fhttp
-from agent.fusion.auth import sign
-from agent.fusion.calibration import load_calibration
-from agent.fusion.service import FusionService, ServiceConfig
-from agent.io.stallmap import load_stall_map
-from agent.sinks.spool import SpoolSink
+from agent.backend import http as fhttp
+from agent.backend.service import FusionService, ServiceConfig
+from agent.car.sinks.spool import SpoolSink
+from agent.model.auth import sign
+from agent.model.calibration import load_calibration
+from agent.model.errors import SkipCounter
+from agent.model.stallmap import load_stall_map
 
 REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "replay_logs" / "lot" / "map.geojson"

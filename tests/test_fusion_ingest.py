@@ -9,12 +9,12 @@ import time
 import msgpack
 import pytest
 
-from agent.fusion.auth import sign
-from agent.fusion.belief import BeliefMap, Markov, Measurement, StallModel, update
-from agent.fusion.ingest import DatagramSource, Ingestor, SpoolReader, validate
-from agent.fusion.store import FusionStore
-from agent.sinks.datagram import open_datagram_sink
-from agent.sinks.spool import SpoolSink
+from agent.backend.ingest import DatagramSource, Ingestor, SpoolReader, validate
+from agent.backend.store import FusionStore
+from agent.car.sinks.datagram import open_datagram_sink
+from agent.car.sinks.spool import SpoolSink
+from agent.model.auth import sign
+from agent.model.belief import BeliefMap, Markov, Measurement, StallModel, update
 
 KEYS = {"probe-01": b"1" * 32, "probe-02": b"2" * 32}
 MODEL = StallModel(Measurement(0.1, 0.2), Markov.from_turnover(0.5, 1.0))

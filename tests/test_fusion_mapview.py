@@ -9,16 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from agent.errors import SkipCounter
-from agent.fusion.belief import Markov, Measurement, StallModel
-from agent.fusion.freespace import (
+from agent.backend.freespace import (
     EARTH_RADIUS_M,
     MAX_LIMIT,
     MAX_RADIUS_M,
     parse_free_query,
     rank_free,
 )
-from agent.fusion.mapview import (
+from agent.backend.mapview import (
     AGE_OPACITY,
     P_COLOURS,
     UNSEEN_OPACITY,
@@ -35,7 +33,9 @@ from agent.fusion.mapview import (
     parse_view_params,
     view_doc,
 )
-from agent.io.stallmap import StallMap, parse_stall_map
+from agent.model.belief import Markov, Measurement, StallModel
+from agent.model.errors import SkipCounter
+from agent.model.stallmap import StallMap, parse_stall_map
 
 LAT0, LON0 = 42.2934, -83.7125
 M_PER_DEG = EARTH_RADIUS_M * math.pi / 180.0  # along a meridian, on the sphere

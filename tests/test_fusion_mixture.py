@@ -11,8 +11,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.fusion.auth import sign
-from agent.fusion.belief import (
+from agent.backend.ingest import Ingestor
+from agent.backend.store import FusionStore
+from agent.model.auth import sign
+from agent.model.belief import (
     BeliefMap,
     Markov,
     Measurement,
@@ -20,7 +22,7 @@ from agent.fusion.belief import (
     mixture_likelihood,
     update,
 )
-from agent.fusion.calibration import (
+from agent.model.calibration import (
     MIN_BIN_SEGMENTS,
     calibration_from_counts,
     confidence,
@@ -30,8 +32,6 @@ from agent.fusion.calibration import (
     segments_from_evaluate_json,
     write_calibration,
 )
-from agent.fusion.ingest import Ingestor
-from agent.fusion.store import FusionStore
 
 HOUR = 3600.0
 T0 = 1_715_695_200.0
@@ -376,7 +376,7 @@ def test_three_agreeing_misregistered_messages_do_not_outvote_the_history():
 def test_window_labels_by_the_joint_likelihood_by_hand():
     # Two stalls, one message each way: the forward pass's log-likelihood by hand, and
     # the label that a zero misregistration share fixes.
-    from agent.fusion.alignment import StallChain, WindowMessage, chain_loglik, window_weights
+    from agent.model.alignment import StallChain, WindowMessage, chain_loglik, window_weights
 
     m = WindowMessage(("A",), (True,), ((0.9, 0.2),), (0.5,), 0.1)
     chain = StallChain(((0.0, (0.8, 0.4), None), (10.0, None, (0, 0))), 0.5, 0.0)

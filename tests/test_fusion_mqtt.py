@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.fusion.auth import add_key, sign
+from agent.model.auth import add_key, sign
 
 if os.environ.get("CI"):
     import paho.mqtt.client  # noqa: F401 - in CI a missing client is a failure, not a skip
@@ -141,7 +141,7 @@ def stop(proc, sig=signal.SIGTERM) -> int:
 
 
 def test_mqtt_ingest_rejects_and_crash_recovery(tmp_path, broker):
-    from agent.fusion.mqtt import MqttSink
+    from agent.backend.mqtt import MqttSink
 
     key = add_key(tmp_path / "keys.toml", "probe-07")
     (tmp_path / "cal.toml").write_text(CALIBRATION)

@@ -17,12 +17,12 @@ from pathlib import Path
 import pytest
 from fusion_by_hand import CALIBRATION, PRIOR, by_hand
 
-from agent.errors import SkipCounter
-from agent.fusion.auth import add_key, sign
-from agent.fusion.mapview import AGE_EDGES_S, AGE_OPACITY, P_COLOURS, P_EDGES, UNSEEN_OPACITY
-from agent.io.stallmap import load_stall_map
-from agent.sinks.datagram import open_datagram_sink
-from agent.sinks.spool import SpoolSink
+from agent.backend.mapview import AGE_EDGES_S, AGE_OPACITY, P_COLOURS, P_EDGES, UNSEEN_OPACITY
+from agent.car.sinks.datagram import open_datagram_sink
+from agent.car.sinks.spool import SpoolSink
+from agent.model.auth import add_key, sign
+from agent.model.errors import SkipCounter
+from agent.model.stallmap import load_stall_map
 
 REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "replay_logs" / "lot" / "map.geojson"

@@ -16,11 +16,11 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from agent.errors import SkipCounter
-from agent.fusion.auth import add_key, sign
-from agent.io.stallmap import load_stall_map
-from agent.sinks.datagram import open_datagram_sink
-from agent.sinks.spool import SpoolSink
+from agent.car.sinks.datagram import open_datagram_sink
+from agent.car.sinks.spool import SpoolSink
+from agent.model.auth import add_key, sign
+from agent.model.errors import SkipCounter
+from agent.model.stallmap import load_stall_map
 
 REPO = Path(__file__).resolve().parents[1]
 MAP = REPO / "replay_logs" / "lot" / "map.geojson"

@@ -1,4 +1,4 @@
-"""agent/geo/transform.py and the meridian convergence, by hand-computed cases.
+"""agent/car/geo/transform.py and the meridian convergence, by hand-computed cases.
 
 Frames: sensor (DistLong along the boresight, DistLat to its left), vehicle (forward, left
 of the reference point), UTM (east, north; heading counter-clockwise from grid east).
@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from agent.geo.projection import UtmProjection
-from agent.geo.transform import (
+from agent.car.geo.transform import (
     course_to_grid_heading_rad,
     rotate,
     sensor_to_vehicle,
     vehicle_to_world,
     world_to_vehicle,
 )
+from agent.model.projection import UtmProjection
 
 R3 = math.sqrt(3.0)
 D = math.radians

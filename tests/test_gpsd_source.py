@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 
-from agent.interfaces.gpsd import GpsdReader, tpv_to_fixes
+from agent.car.interfaces.gpsd import GpsdReader, tpv_to_fixes
 
 TPV = {
     "class": "TPV",

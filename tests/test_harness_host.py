@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.trip import find_trip
 from agent.cli.harness import (
     HarnessEnvError,
     NmeaStretcher,
@@ -27,9 +29,7 @@ from agent.cli.harness import (
     stall_views,
     stretch_trip,
 )
-from agent.errors import InputError, SkipCounter
-from agent.io.nmealog import read_nmea_log
-from agent.trip import find_trip
+from agent.model.errors import InputError, SkipCounter
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"
@@ -158,10 +158,10 @@ def test_a_pilot_slice_through_the_live_daemon_matches_the_replay(tmp_path):
 def test_load_generator_makes_real_object_lists_and_a_drive():
     """The --load stream is object-list cycles the decoder really decodes, and its NMEA
     drive places the parked cars where they are: the benchmark exercises the whole path."""
-    from agent.can_frames import FrameBatch
+    from agent.car.can_frames import FrameBatch
+    from agent.car.pipeline import Pipeline
     from agent.cli.harness import LoadDrive, load_frames
-    from agent.pipeline import Pipeline
-    from agent.vehicle import load_vehicle
+    from agent.model.vehicle import load_vehicle
 
     vehicle = load_vehicle(PILOT / "vehicle.toml")
     pipe = Pipeline(vehicle)

@@ -1,4 +1,4 @@
-"""The stalls' P(occupied) from the rays' counts (agent.detect.judgement)."""
+"""The stalls' P(occupied) from the rays' counts (agent.car.detect.judgement)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from agent.detect import judgement
-from agent.detect.freespace import StallEvidence
-from agent.detect.judgement import JudgeParams
+from agent.car.detect import judgement
+from agent.car.detect.freespace import StallEvidence
+from agent.car.detect.judgement import JudgeParams
 
 P = JudgeParams()
 

@@ -1,11 +1,11 @@
-"""agent.detect.margins: the free length between two clusters of a row, by linear SVM."""
+"""agent.car.detect.margins: the free length between two clusters of a row, by linear SVM."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.detect.margins import free_spaces, svm_gap
+from agent.car.detect.margins import free_spaces, svm_gap
 
 
 def face(rng, x_lo, x_hi, n, depth=0.5, noise=0.05):
@@ -84,7 +84,7 @@ def test_free_spaces():
 def test_fast_fit_is_the_estimators_fit(seed, nu):
     from sklearn.svm import SVC, NuSVC
 
-    from agent.detect import margins
+    from agent.car.detect import margins
 
     rng = np.random.default_rng(seed)
     na, nb = rng.integers(5, 300, 2)
@@ -107,7 +107,7 @@ def test_fast_fit_is_the_estimators_fit(seed, nu):
 
 
 def test_fast_fit_is_checked_once_and_falls_back(monkeypatch):
-    from agent.detect import margins
+    from agent.car.detect import margins
 
     rng = np.random.default_rng(7)
     a, b = face(rng, -3.0, -0.5, 80), face(rng, 0.5, 3.0, 80)
@@ -129,7 +129,7 @@ def test_fast_fit_is_checked_once_and_falls_back(monkeypatch):
 
 
 def test_percentile_of_sorted_is_numpys():
-    from agent.detect.grouped import percentile_sorted
+    from agent.car.detect.grouped import percentile_sorted
 
     rng = np.random.default_rng(11)
     for n in [1, 2, 3, 7, 50, 299, 300, 1000]:
@@ -146,7 +146,7 @@ def test_the_estimators_own_fit_when_asked():
     same margins, and no use of the fast path."""
     from unittest import mock
 
-    from agent.detect import margins
+    from agent.car.detect import margins
 
     rng = np.random.default_rng(3)
     a = np.column_stack([rng.uniform(0, 2, 80), rng.normal(0, 0.2, 80)])

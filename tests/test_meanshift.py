@@ -1,4 +1,4 @@
-"""agent.detect.meanshift: the same clustering as scikit-learn's MeanShift, fast.
+"""agent.car.detect.meanshift: the same clustering as scikit-learn's MeanShift, fast.
 
 Small clouds are compared with sklearn itself; larger ones (up to 3000 points, where
 sklearn takes tens of seconds) with a brute-force transcription of sklearn's algorithm
@@ -12,8 +12,8 @@ import pytest
 from sklearn.cluster import MeanShift
 from sklearn.metrics import adjusted_rand_score
 
-from agent.detect import kernels, meanshift
-from agent.detect.meanshift import mean_shift
+from agent.car.detect import kernels, meanshift
+from agent.car.detect.meanshift import mean_shift
 
 UTM = np.array([277_500.0, 4_685_000.0])  # Ann Arbor, zone 17N: large coordinates
 
@@ -204,7 +204,7 @@ def test_dense_row_clustering_does_not_depend_on_the_cells(monkeypatch):
     assert centres.shape == ref_centres.shape and np.abs(centres - ref_centres).max() < 1e-9
 
 
-# The compiled disc sums (agent/detect/_kernels.c) against the numpy version: the same
+# The compiled disc sums (agent/car/detect/_kernels.c) against the numpy version: the same
 # neighbour sets (counts and identity-weight sums exact), coordinate sums equal to rounding.
 
 
@@ -217,7 +217,7 @@ def test_the_compiled_kernel_is_built():
     if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
         assert kernels.name() == "numpy"
     else:
-        assert kernels.name() == "c", "agent.detect._kernels was not built"
+        assert kernels.name() == "c", "agent.car.detect._kernels was not built"
 
 
 @pytest.mark.parametrize(

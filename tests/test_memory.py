@@ -1,4 +1,4 @@
-"""agent.detect.memory: what one segment leaves for the next segment's registration."""
+"""agent.car.detect.memory: what one segment leaves for the next segment's registration."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.detect.memory import RegistrationMemory
-from agent.detect.occupancy import SegmentResult, StallJudgement, detect_segment
-from agent.detect.params import DetectParams, RegistrationParams, SegmentPriors
-from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
-from agent.points import Poses, ProjectedPoints, Segment
+from agent.car.detect.memory import RegistrationMemory
+from agent.car.detect.occupancy import SegmentResult, StallJudgement, detect_segment
+from agent.car.detect.params import DetectParams, RegistrationParams, SegmentPriors
+from agent.car.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
+from agent.car.points import Poses, ProjectedPoints, Segment
 
 VEHICLE = six_srr_vehicle()
 ROW = [True, True, True, False, True, True, False, True, True, True, False, False, True, True]
@@ -155,7 +155,7 @@ def test_the_receivers_velocity_measures_how_the_bias_moved():
         np.zeros(t.size),
         np.full(t.size, 3.0) + rng.normal(0, 0.03, t.size),
     )
-    from agent.detect.memory import bias_change
+    from agent.car.detect.memory import bias_change
 
     d, path = bias_change(poses, 5.0, 29.0)
     assert abs(d[0] - 1.9) < 0.15 and abs(d[1]) < 0.1

@@ -6,10 +6,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.errors import InputError
-from agent.geo.projection import UtmProjection
-from agent.messages import MessageWriter, build_message, iter_messages, read_messages
-from agent.points import Poses, ProjectedPoints, Segment
+from agent.car.message import build_message
+from agent.car.points import Poses, ProjectedPoints, Segment
+from agent.model.errors import InputError
+from agent.model.messages import MessageWriter, iter_messages, read_messages
+from agent.model.projection import UtmProjection
 
 
 @dataclass

@@ -11,7 +11,7 @@ import msgpack
 import pytest
 
 from agent.cli.main import main
-from agent.fusion.auth import add_key, sign
+from agent.model.auth import add_key, sign
 
 REPO = Path(__file__).resolve().parents[1]
 LOT = REPO / "replay_logs" / "lot"
@@ -96,7 +96,7 @@ def test_signatures_verified(lot_messages, tmp_path, capsys):
 
 
 def test_a_spool_directory_is_read(tmp_path, capsys):
-    from agent.sinks.spool import SpoolSink
+    from agent.car.sinks.spool import SpoolSink
 
     spool = tmp_path / "spool"
     sink = SpoolSink(spool, fsync=False)

@@ -1,4 +1,4 @@
-"""agent.interfaces.mmsg: recvmmsg through ctypes, on real sockets.
+"""agent.car.interfaces.mmsg: recvmmsg through ctypes, on real sockets.
 
 CAN_RAW needs the VM (tests/vcan: the daemon's live tests read through this); the same
 system call and control messages (SO_TIMESTAMPNS, SO_RXQ_OVFL) work on a UDP socket on
@@ -15,8 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from agent.interfaces import mmsg
-from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS, MultiRecv
+from agent.car.interfaces import mmsg
+from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS, MultiRecv
 
 
 def test_recvmmsg_is_there():

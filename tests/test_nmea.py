@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.errors import InputError, SkipCounter
-from agent.gps.fixes import Fixes
-from agent.gps.nmea import NmeaParser, host_time
-from agent.io.nmealog import iter_nmea_lines, read_nmea_log
+from agent.car.gps.fixes import Fixes
+from agent.car.gps.nmea import NmeaParser, host_time
+from agent.car.io.nmealog import iter_nmea_lines, read_nmea_log
+from agent.model.errors import InputError, SkipCounter
 
 DATA = Path(__file__).resolve().parent / "data"
 CORPUS = DATA / "gpsd-nmea"

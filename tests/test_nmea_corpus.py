@@ -30,10 +30,10 @@ from pathlib import Path
 
 import pytest
 
-from agent.errors import SkipCounter
-from agent.gps.fixes import Fixes
-from agent.gps.nmea import NmeaParser
-from agent.io.nmealog import iter_nmea_lines, read_nmea_log
+from agent.car.gps.fixes import Fixes
+from agent.car.gps.nmea import NmeaParser
+from agent.car.io.nmealog import iter_nmea_lines, read_nmea_log
+from agent.model.errors import SkipCounter
 
 DATA = Path(__file__).resolve().parent / "data"
 CORPUS = DATA / "gpsd-nmea"

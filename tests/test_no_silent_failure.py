@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from agent.cli.main import main
-from agent.errors import InputError
-from agent.io.tomlkeys import key_line
-from agent.vehicle import load_vehicle
+from agent.model.errors import InputError
+from agent.model.tomlkeys import key_line
+from agent.model.vehicle import load_vehicle
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"

@@ -1,4 +1,4 @@
-"""agent.detect.observed: the fast sensor-view tests against plain per-pair / per-stall loops.
+"""agent.car.detect.observed: the fast sensor-view tests against plain per-pair / per-stall loops.
 
 The references below are the straightforward versions (every point against every pose and
 sensor; one stall at a time), written out here independently of the module. Inputs: random
@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.detect import observed, stallframe
-from agent.detect.pathframe import PathFrame
-from agent.points import Poses
-from agent.vehicle import load_vehicle
+from agent.car.detect import observed, stallframe
+from agent.car.detect.pathframe import PathFrame
+from agent.car.points import Poses
+from agent.model.vehicle import load_vehicle
 
 REPO = Path(__file__).resolve().parents[1]
 LOGS = REPO / "replay_logs"
@@ -59,12 +59,12 @@ def vehicle():
 
 @pytest.fixture(params=["c", "numpy"])
 def kernel(request, monkeypatch):
-    """seen_mask both ways: the compiled kernel (agent/detect/_kernels.c) and its numpy
+    """seen_mask both ways: the compiled kernel (agent/car/detect/_kernels.c) and its numpy
     twin, each against the reference."""
-    from agent.detect import kernels
+    from agent.car.detect import kernels
 
     if request.param == "c":
-        assert kernels.LIB is not None, "agent.detect._kernels was not built"
+        assert kernels.LIB is not None, "agent.car.detect._kernels was not built"
     else:
         monkeypatch.setattr(kernels, "LIB", None)
     return request.param
@@ -161,8 +161,8 @@ def hidden_reference(stalls, frame, fronts):
 @pytest.fixture(scope="module")
 def real_segments():
     """(segment, vehicle, stall map in UTM) of the shipped lot and street trips."""
-    from agent.replay import replay_trip
-    from agent.trip import find_trip
+    from agent.car.replay import replay_trip
+    from agent.car.trip import find_trip
 
     out = []
     for name in ("lot", "street"):

@@ -1,6 +1,6 @@
-"""agent.detect.occupancy: one segment in, stall judgements, gaps and clusters out.
+"""agent.car.detect.occupancy: one segment in, stall judgements, gaps and clusters out.
 
-The segments are synthetic passes (agent.detect.synthetic) with known answers: rows of
+The segments are synthetic passes (agent.car.detect.synthetic) with known answers: rows of
 parked cars as radar point clouds with noise, clutter, poles and moving cars.
 """
 
@@ -11,11 +11,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from agent.detect.occupancy import detect_segment
-from agent.detect.params import DetectParams, RegistrationParams
-from agent.detect.pathframe import PathFrame
-from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
-from agent.points import Poses, ProjectedPoints, Segment
+from agent.car.detect.occupancy import detect_segment
+from agent.car.detect.params import DetectParams, RegistrationParams
+from agent.car.detect.pathframe import PathFrame
+from agent.car.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
+from agent.car.points import Poses, ProjectedPoints, Segment
 
 VEHICLE = six_srr_vehicle()
 

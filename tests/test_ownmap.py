@@ -1,4 +1,4 @@
-"""The car's own map of its passes (agent/sinks/ownmap.py): the fusion's BeliefMap fed with
+"""The car's own map of its passes (agent/car/sinks/ownmap.py): the fusion's BeliefMap fed with
 every message the car emits, written as GeoJSON, rebuilt from the spool after a restart."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from agent.errors import SkipCounter
-from agent.fusion.calibration import load_calibration
-from agent.io.stallmap import load_stall_map
-from agent.replay import replay_trip
-from agent.sinks.ownmap import OwnMapSink
-from agent.sinks.spool import SpoolSink, read_spool
-from agent.trip import find_trip
+from agent.car.replay import replay_trip
+from agent.car.sinks.ownmap import OwnMapSink
+from agent.car.sinks.spool import SpoolSink, read_spool
+from agent.car.trip import find_trip
+from agent.model.calibration import load_calibration
+from agent.model.errors import SkipCounter
+from agent.model.stallmap import load_stall_map
 
 STREET = Path(__file__).resolve().parents[1] / "replay_logs" / "street"
 

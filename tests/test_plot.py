@@ -11,8 +11,8 @@ from agent.cli.main import main
 
 @pytest.fixture(scope="module")
 def trip(tmp_path_factory):
-    from agent.sim.scenes import SceneOptions
-    from agent.sim.trip import simulate_to_dir
+    from agent.lab.sim.scenes import SceneOptions
+    from agent.lab.sim.trip import simulate_to_dir
 
     d = tmp_path_factory.mktemp("plot") / "pilot"
     simulate_to_dir("pilot", d, SceneOptions(seed=2, stalls=6, speed_mph=9.0))

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.backend.mapview import P_COLOURS, colour_class
 from agent.cli.main import main
-from agent.errors import SkipCounter
-from agent.fusion.belief import BeliefMap
-from agent.fusion.calibration import calibration_from_counts
-from agent.fusion.geojson import build_geojson, rows_from_beliefs, write_geojson
-from agent.fusion.mapview import P_COLOURS, colour_class
-from agent.io.stallmap import load_stall_map
+from agent.model.belief import BeliefMap
+from agent.model.calibration import calibration_from_counts
+from agent.model.errors import SkipCounter
+from agent.model.geojson import build_geojson, rows_from_beliefs, write_geojson
+from agent.model.stallmap import load_stall_map
 
 REPO = Path(__file__).resolve().parents[1]
 T = 1_715_695_200.0

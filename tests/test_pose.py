@@ -1,4 +1,4 @@
-"""PoseTrack (agent/geo/pose.py) and ClockSync (agent/geo/clock.py): the pose of the car on
+"""PoseTrack (agent/car/geo/pose.py) and ClockSync (agent/car/geo/clock.py): the pose of the car on
 the GPS clock, and the host clock mapped onto it."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from agent.geo.clock import ClockSync
-from agent.geo.pose import R_NO_HEADING, R_NOT_INCREASING, PoseTrack
-from agent.geo.projection import UtmProjection
-from agent.gps.fixes import Fixes
+from agent.car.geo.clock import ClockSync
+from agent.car.geo.pose import R_NO_HEADING, R_NOT_INCREASING, PoseTrack
+from agent.car.gps.fixes import Fixes
+from agent.model.projection import UtmProjection
 
 ANN_ARBOR = (42.2808, -83.7430)
 PROJ = UtmProjection.for_point(*ANN_ARBOR)
@@ -431,8 +431,8 @@ def test_every_corpus_log_gives_a_sane_track():
     """The 114 real receiver logs through parser and track: increasing times, finite
     poses, and where a car drives steadily (rst39.log: an OxTS unit at ~9 m/s, RMC at
     1 Hz and GGA at 10 Hz) the heading follows the direction of travel."""
-    from agent.errors import SkipCounter
-    from agent.io.nmealog import read_nmea_log
+    from agent.car.io.nmealog import read_nmea_log
+    from agent.model.errors import SkipCounter
 
     corpus = Path(__file__).resolve().parent / "data" / "gpsd-nmea"
     logs = sorted(corpus.glob("*.log"))

@@ -5,9 +5,9 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
 from agent.cli import progress
-from agent.replay import replay_trip
-from agent.trip import find_trip
 
 PILOT = Path(__file__).resolve().parents[1] / "replay_logs" / "pilot"
 

@@ -9,21 +9,21 @@ import cantools
 import numpy as np
 import pytest
 
-from agent.can_frames import FrameBatch
-from agent.errors import InputError, SkipCounter
-from agent.io.canlog import read_can_log
-from agent.radar import decoder as dec
-from agent.radar.bitfields import BitField, MessageLayout
-from agent.radar.decoder import RadarDecoder
-from agent.radar.detections import Detections
-from agent.radar.profile import (
+from agent.car.can_frames import FrameBatch
+from agent.car.io.canlog import read_can_log
+from agent.car.radar import decoder as dec
+from agent.car.radar.bitfields import BitField, MessageLayout
+from agent.car.radar.decoder import RadarDecoder
+from agent.car.radar.detections import Detections
+from agent.car.radar.profile import (
     PROB_OF_EXIST_VALUE,
     default_dbc_path,
     load_profile,
     prob_exist_from_class,
     prob_exist_to_class,
 )
-from agent.vehicle import RadarProfileConfig
+from agent.model.errors import InputError, SkipCounter
+from agent.model.vehicle import RadarProfileConfig
 
 DATA = Path(__file__).resolve().parent / "data"
 CORPUS_LOG = DATA / "ars408" / "candump.log"

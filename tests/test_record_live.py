@@ -10,6 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
 from agent.cli.harness import (
     DaemonProcess,
     GpsPlayer,
@@ -20,10 +23,7 @@ from agent.cli.harness import (
     radar_frames,
     slice_trip,
 )
-from agent.errors import SkipCounter
-from agent.io.nmealog import read_nmea_log
-from agent.replay import replay_trip
-from agent.trip import find_trip
+from agent.model.errors import SkipCounter
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"

@@ -1,18 +1,18 @@
-"""agent.detect.registration: registering a biased GPS to the map; and the gaps' judgement
-(agent.detect.judgement.gap_log_odds)."""
+"""agent.car.detect.registration: registering a biased GPS to the map; and the gaps' judgement
+(agent.car.detect.judgement.gap_log_odds)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.detect import judgement, registration, stallframe
-from agent.detect.judgement import GapParams
-from agent.detect.occupancy import detect_segment
-from agent.detect.params import DetectParams, RegistrationParams, SegmentPriors
-from agent.detect.pathframe import PathFrame
-from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
-from agent.points import Poses
+from agent.car.detect import judgement, registration, stallframe
+from agent.car.detect.judgement import GapParams
+from agent.car.detect.occupancy import detect_segment
+from agent.car.detect.params import DetectParams, RegistrationParams, SegmentPriors
+from agent.car.detect.pathframe import PathFrame
+from agent.car.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
+from agent.car.points import Poses
 
 VEHICLE = six_srr_vehicle()
 
@@ -302,8 +302,8 @@ def test_coarse_lateral_profile_finds_a_row_that_crossed_the_path():
     # A parallel row whose front the map puts 2 m right of the path; the GPS track runs 3 m
     # right of the truth, so the cars' flanks come out 1 m LEFT of the path; deeper returns
     # (the cars' ends, the kerb) lie beyond the flanks as the probe really saw them.
-    from agent.detect.registration import coarse_lateral_profile
-    from agent.detect.stallframe import StallGeometry
+    from agent.car.detect.registration import coarse_lateral_profile
+    from agent.car.detect.stallframe import StallGeometry
 
     n = 12
     s0 = np.arange(n) * 6.5

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from agent.cli.main import main
-from agent.fusion.auth import add_key, load_keys, verify
-from agent.messages import read_messages
+from agent.model.auth import add_key, load_keys, verify
+from agent.model.messages import read_messages
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"

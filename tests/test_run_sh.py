@@ -25,6 +25,7 @@ def _fake_repo(tmp_path: Path, ruff_check_rc: int, pytest_rc: int) -> Path:
     shutil.copy(REPO / "tests" / "run.sh", root / "tests" / "run.sh")
     _stub(root / ".venv/bin/ruff", f'[ "$1" = check ] && exit {ruff_check_rc}; exit 0')
     _stub(root / ".venv/bin/pytest", f'echo "pytest $*" >> "$MARKS"; exit {pytest_rc}')
+    _stub(root / ".venv/bin/lint-imports", 'echo "lint-imports" >> "$MARKS"; exit 0')
     _stub(root / "tests/vcan/run_vm_tests.sh", 'echo "vm ran" >> "$MARKS"; exit 0')
     return root
 
@@ -57,4 +58,4 @@ def test_all_stages_passing_exits_0(tmp_path):
     root = _fake_repo(tmp_path, ruff_check_rc=0, pytest_rc=0)
     r, marks = _run(root, tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "vm ran" in marks and "== all stages passed" in r.stdout
+    assert "lint-imports" in marks and "vm ran" in marks and "== all stages passed" in r.stdout

@@ -8,8 +8,8 @@ import socket
 
 import pytest
 
-from agent import sdnotify
-from agent.sdnotify import Notifier, watchdog_timeout_s
+from agent.model import sdnotify
+from agent.model.sdnotify import Notifier, watchdog_timeout_s
 
 
 def _recv(sock: socket.socket) -> list[str]:

@@ -1,7 +1,7 @@
 import numpy as np
 
-from agent.points import Poses, ProjectedPoints
-from agent.segmenter import Segmenter, SegmenterParams
+from agent.car.points import Poses, ProjectedPoints
+from agent.car.segmenter import Segmenter, SegmenterParams
 
 
 def path_poses(t, x, y, heading_rad, speed=3.0):

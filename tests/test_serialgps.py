@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from agent.gps.nmea import NmeaParser
-from agent.interfaces.serialgps import SerialGpsReader
+from agent.car.gps.nmea import NmeaParser
+from agent.car.interfaces.serialgps import SerialGpsReader
 
 RMC = "$GPRMC,123519.00,A,4217.5860,N,08342.9660,W,5.0,90.0,140524,,,A*{cs}"
 GGA = "$GPGGA,123519.00,4217.5860,N,08342.9660,W,1,08,0.9,263.0,M,-34.5,M,,*{cs}"

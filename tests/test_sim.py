@@ -11,23 +11,23 @@ import cantools
 import numpy as np
 import pytest
 
-from agent.cli import simulate as cli
-from agent.radar.detections import (
+from agent.car.radar.detections import (
     DYNPROP_MOVING,
     DYNPROP_ONCOMING,
     DYNPROP_STATIONARY,
 )
-from agent.radar.profile import default_dbc_path, load_profile
-from agent.sim.radar_model import RadarSimulator
-from agent.sim.scenes import (
+from agent.car.radar.profile import default_dbc_path, load_profile
+from agent.cli import simulate as cli
+from agent.lab.sim.radar_model import RadarSimulator
+from agent.lab.sim.scenes import (
     SceneOptions,
     build_scene,
     scene_from_parts,
 )
-from agent.sim.trajectory import PathBuilder
-from agent.sim.trip import simulate, simulate_to_dir
-from agent.sim.world import KIND_CAR, KIND_POLE, Mover, straight_path
-from agent.vehicle import load_vehicle
+from agent.lab.sim.trajectory import PathBuilder
+from agent.lab.sim.trip import simulate, simulate_to_dir
+from agent.lab.sim.world import KIND_CAR, KIND_POLE, Mover, straight_path
+from agent.model.vehicle import load_vehicle
 
 # --------------------------------------------------------------------------- fixtures
 
@@ -147,7 +147,7 @@ def test_general_frames_carry_the_reports(pilot_res, db):
 
 
 def test_frames_match_the_radar_profiles_encoder(pilot_res):
-    """One cycle's frames equal what agent.radar.profile.encode_cycle makes of the same
+    """One cycle's frames equal what agent.car.radar.profile.encode_cycle makes of the same
     objects (the simulator packs the whole trip at once through the same bit layouts)."""
     veh = pilot_res.scene.vehicle
     prof = load_profile(veh.radar, [s.id for s in veh.sensors])
@@ -212,8 +212,8 @@ def test_nmea_lines_have_host_prefix_and_valid_checksums(pilot_dir, pilot_res):
 
 
 def test_nmea_parser_of_the_project_reads_10hz_fixes(pilot_dir, pilot_res):
-    from agent.errors import SkipCounter
-    from agent.io.nmealog import read_nmea_log
+    from agent.car.io.nmealog import read_nmea_log
+    from agent.model.errors import SkipCounter
 
     skips = SkipCounter()
     fixes = read_nmea_log(pilot_dir / "gps.nmea", skips)

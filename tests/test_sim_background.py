@@ -1,4 +1,4 @@
-"""The simulator's background (agent.sim.background, rows, stall_truth): what real places
+"""The simulator's background (agent.lab.sim.background, rows, stall_truth): what real places
 have behind and around their stalls, the radar physics of it, and the truth it implies."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from agent.sim.gps_model import GpsParams, simulate_gps
-from agent.sim.radar_model import TRUTH_GHOST, RadarSimulator
-from agent.sim.scenes import SceneOptions, build_scene, scene_from_parts
-from agent.sim.stall_truth import ROOM_M, settle_truth, stall_axes
-from agent.sim.trajectory import PathBuilder
-from agent.sim.trip import simulate
-from agent.sim.world import (
+from agent.lab.sim.gps_model import GpsParams, simulate_gps
+from agent.lab.sim.radar_model import TRUTH_GHOST, RadarSimulator
+from agent.lab.sim.scenes import SceneOptions, build_scene, scene_from_parts
+from agent.lab.sim.stall_truth import ROOM_M, settle_truth, stall_axes
+from agent.lab.sim.trajectory import PathBuilder
+from agent.lab.sim.trip import simulate
+from agent.lab.sim.world import (
     EXTENDED_KINDS,
     KIND_CAR,
     KIND_HEDGE,
@@ -27,7 +27,7 @@ from agent.sim.world import (
     is_vehicle,
     rect_corners,
 )
-from agent.sim.writer import stall_map_geojson, truth_doc
+from agent.lab.sim.writer import stall_map_geojson, truth_doc
 
 RIGHT_SIDE = 3  # the probe's right side radar: yaw -90, 80 degrees, 10 m
 
@@ -333,7 +333,7 @@ def test_backgrounds_vary_with_the_seed_within_their_ranges():
 
 
 def test_a_street_has_frontages_behind_its_curb_and_never_on_the_sidewalk():
-    from agent.sim.scenes import SIDEWALK_L_M, SIDEWALK_R_M
+    from agent.lab.sim.scenes import SIDEWALK_L_M, SIDEWALK_R_M
 
     sc = build_scene("street", SceneOptions(seed=4))
     o = sc.objects
@@ -391,7 +391,7 @@ def test_a_held_gps_bias_stays_two_to_three_metres_and_drifts_slowly():
 
 @pytest.mark.parametrize("name", ["pilot", "lot", "angled", "street"])
 def test_the_probe_drives_through_no_body_and_no_two_parked_bodies_overlap(name):
-    from agent.sim.stall_truth import _in_rect
+    from agent.lab.sim.stall_truth import _in_rect
 
     for seed in range(1, 11):  # seeds 8 and 10 once put a van in the aisle, a nose on a nose
         sc = build_scene(name, SceneOptions(seed=seed))

@@ -1,15 +1,15 @@
 """The robustness sweep's parts: another radar layout reaches the trip directory (its
 vehicle.toml and its CAN frames), and a trip of the commonest production layout is judged
-through the same pipeline (the full sweep is ``python -m agent.sim.robustness``)."""
+through the same pipeline (the full sweep is ``python -m agent.lab.sim.robustness``)."""
 
 from __future__ import annotations
 
-from agent.replay import replay_trip
-from agent.sim.robustness import VARIANTS, format_table, run_one
-from agent.sim.scenes import SceneOptions
-from agent.sim.trip import simulate_to_dir
-from agent.trip import find_trip
-from agent.vehicle import load_vehicle
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.sim.robustness import VARIANTS, format_table, run_one
+from agent.lab.sim.scenes import SceneOptions
+from agent.lab.sim.trip import simulate_to_dir
+from agent.model.vehicle import load_vehicle
 
 
 def test_another_layout_is_simulated_and_written(tmp_path):
@@ -39,8 +39,8 @@ def test_the_four_corner_layout_is_judged_on_a_lot(tmp_path):
 
 
 def test_the_sweep_runs_slow_passes_off_street_and_passes_the_background_on(monkeypatch, tmp_path):
-    from agent.evaluate import Counts
-    from agent.sim import robustness
+    from agent.lab.evaluate import Counts
+    from agent.lab.sim import robustness
 
     seen = []
 

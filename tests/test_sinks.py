@@ -15,16 +15,16 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from agent.errors import InputError
-from agent.sinks import MultiSink, Sink, sinks_from_config
-from agent.sinks.datagram import (
+from agent.car.sinks import MultiSink, Sink, sinks_from_config
+from agent.car.sinks.datagram import (
     DEFAULT_MAX_DATAGRAM,
     UdpSink,
     UnixDatagramSink,
     open_datagram_sink,
 )
-from agent.sinks.spool import SpoolSink, read_spool
-from agent.sinks.stdout import StdoutSink
+from agent.car.sinks.spool import SpoolSink, read_spool
+from agent.car.sinks.stdout import StdoutSink
+from agent.model.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from agent.errors import InputError, SkipCounter
-from agent.messages import encode, read_messages
-from agent.sinks.spool import SpoolSink, last_spooled_seq, read_spool, scan_spool, spool_files
+from agent.car.sinks.spool import SpoolSink, last_spooled_seq, read_spool, scan_spool, spool_files
+from agent.model.errors import InputError, SkipCounter
+from agent.model.messages import encode, read_messages
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def _seqs(directory) -> list[int]:
 WRITER = textwrap.dedent(
     """
     import sys
-    from agent.sinks.spool import SpoolSink
+    from agent.car.sinks.spool import SpoolSink
 
     spool = SpoolSink(sys.argv[1], max_file_bytes=4096, max_total_bytes=1 << 30)
     seq = 1

@@ -1,4 +1,4 @@
-"""agent.io.stallmap: the GeoJSON parking-space map, native and OpenStreetMap-style."""
+"""agent.model.stallmap: the GeoJSON parking-space map, native and OpenStreetMap-style."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from agent.errors import InputError, SkipCounter
-from agent.geo.projection import UtmProjection
-from agent.io.stallmap import StallMap, load_stall_map, write_stall_map
+from agent.model.errors import InputError, SkipCounter
+from agent.model.projection import UtmProjection
+from agent.model.stallmap import StallMap, load_stall_map, write_stall_map
 
 LAT0, LON0 = 42.2931, -83.7161  # Ann Arbor
 M_LAT = 1.0 / 111_132.0

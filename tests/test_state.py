@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from agent.errors import InputError
-from agent.state import SeqCounter, default_state_dir
+from agent.model.errors import InputError
+from agent.model.state import SeqCounter, default_state_dir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def test_default_state_dir_follows_systemd(monkeypatch):
 CHILD = textwrap.dedent(
     """
     import sys
-    from agent.state import SeqCounter
+    from agent.model.state import SeqCounter
 
     c = SeqCounter(sys.argv[1], "probe-01", block=int(sys.argv[2]))
     while True:

@@ -1,4 +1,4 @@
-"""agent.study: the step-one criterion on cases with a known answer, the regression, the
+"""agent.lab.study: the step-one criterion on cases with a known answer, the regression, the
 one-step judgement, and a quick study on one tiny simulated trip."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from agent.detect.occupancy import Cluster, SegmentResult, StallJudgement
-from agent.detect.params import DetectParams
-from agent.study import stepone
-from agent.study.scoring import ols, one_step_judgement
+from agent.car.detect.occupancy import Cluster, SegmentResult, StallJudgement
+from agent.car.detect.params import DetectParams
+from agent.lab.study import stepone
+from agent.lab.study.scoring import ols, one_step_judgement
 
 CARS_S = np.array([3.0, 8.2, 13.4, 21.2, 26.4])  # five cars, free stalls between some
 
@@ -92,8 +92,8 @@ def test_ols_matches_scipy_linregress():
 
 def test_one_step_calls_free_every_stall_without_a_cluster_centre():
     """Two cars side by side make one cluster: one step calls one of their stalls free."""
-    from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
-    from agent.study.data import SegmentRecord, StudyTrip
+    from agent.car.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
+    from agent.lab.study.data import SegmentRecord, StudyTrip
 
     r = Row(
         side=-1, kind="perpendicular", x0=10.0, n=4, front_m=3.0, occupied=[True, True, False, True]
@@ -117,8 +117,8 @@ def test_one_step_calls_free_every_stall_without_a_cluster_centre():
 
 @pytest.fixture(scope="module")
 def tiny_trip(tmp_path_factory):
-    from agent.sim.scenes import SceneOptions
-    from agent.sim.trip import simulate_to_dir
+    from agent.lab.sim.scenes import SceneOptions
+    from agent.lab.sim.trip import simulate_to_dir
 
     d = tmp_path_factory.mktemp("tiny") / "pilot"
     simulate_to_dir("pilot", d, SceneOptions(seed=4, stalls=5, speed_mph=9.0))

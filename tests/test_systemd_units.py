@@ -158,8 +158,8 @@ def test_can_network_file():
 
 
 def test_sysctl_file_lets_the_agent_have_the_buffer_it_asks_for():
-    from agent.daemon import SMALL_RCVBUF
-    from agent.interfaces.socketcan import RCVBUF_BYTES
+    from agent.car.daemon import SMALL_RCVBUF
+    from agent.car.interfaces.socketcan import RCVBUF_BYTES
 
     settings = {}
     for line in SYSCTL.read_text().splitlines():
@@ -249,10 +249,10 @@ SANDBOX_CHILD = textwrap.dedent(
     pynmea2.parse("$GPGGA,184353.07,1929.045,S,02410.506,E,1,04,2.6,100.00,M,-33.9,M,,0000*6D")
 
     # The agent's own I/O: fsync'ed spool, the seq counter, datagrams, sd_notify.
-    from agent.sinks.spool import SpoolSink, read_spool
-    from agent.sinks.datagram import open_datagram_sink
-    from agent.state import SeqCounter
-    from agent.sdnotify import Notifier
+    from agent.car.sinks.spool import SpoolSink, read_spool
+    from agent.car.sinks.datagram import open_datagram_sink
+    from agent.model.state import SeqCounter
+    from agent.model.sdnotify import Notifier
     d = tempfile.mkdtemp()
     seqs = SeqCounter(d, "probe-01", block=2)
     with SpoolSink(os.path.join(d, "spool"), max_file_bytes=100) as spool:

@@ -1,11 +1,11 @@
-"""agent.detect.thinning: each sensor's cycles kept one per stretch of travel."""
+"""agent.car.detect.thinning: each sensor's cycles kept one per stretch of travel."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from agent.detect.thinning import keep_by_travel
-from agent.points import Poses
+from agent.car.detect.thinning import keep_by_travel
+from agent.car.points import Poses
 
 
 def _poses(t: np.ndarray, speed: np.ndarray) -> Poses:

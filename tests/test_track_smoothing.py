@@ -1,11 +1,11 @@
-"""agent.geo.track_smoothing: the integrated velocity held to the fixes."""
+"""agent.car.geo.track_smoothing: the integrated velocity held to the fixes."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from agent.geo.track_smoothing import smoothed_headings, smoothed_positions
-from agent.points import Poses
+from agent.car.geo.track_smoothing import smoothed_headings, smoothed_positions
+from agent.car.points import Poses
 
 
 def _drive(speed_scale: float = 1.0, seed: int = 0, turn: bool = True):

@@ -62,7 +62,7 @@ def test_a_wheel_from_the_repository_installs_with_its_dbc(tmp_path):
     where = tmp_path / "elsewhere"
     where.mkdir()
     probe = (
-        "import agent, sys; from agent.radar.profile import default_dbc_path; "
+        "import agent, sys; from agent.car.radar.profile import default_dbc_path; "
         "p = default_dbc_path(); print(agent.__file__); print(p); print(p.is_file())"
     )
     out = _run([str(py), "-c", probe], cwd=where).stdout.split()

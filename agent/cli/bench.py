@@ -50,8 +50,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.bench.report import SECTIONS, BenchConfig, run_bench
-    from agent.bench.trips import default_work_dir
+    from agent.lab.bench.report import SECTIONS, BenchConfig, run_bench
+    from agent.lab.bench.trips import default_work_dir
 
     limit = args.limit if args.limit is not None else (1.0 if args.quick else 30.0)
     if limit <= 0:

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -92,10 +92,12 @@ def _edges(text: str | None, default: tuple[float, ...]) -> tuple[float, ...] | 
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.car.replay import replay_trip
+    from agent.car.trip import find_trip
     from agent.cli.progress import replay_progress
-    from agent.errors import SkipCounter
-    from agent.evaluate import evaluate_messages
-    from agent.fusion.calibration import (
+    from agent.lab.evaluate import evaluate_messages
+    from agent.lab.truth import load_truth
+    from agent.model.calibration import (
         DEFAULT_CONFIDENCE_EDGES,
         DEFAULT_TURNOVER_PER_H,
         calibration_from_counts,
@@ -105,10 +107,8 @@ def run(args: argparse.Namespace) -> int:
         segments_from_evaluate_json,
         write_calibration,
     )
-    from agent.io.stallmap import load_stall_map
-    from agent.io.truth import load_truth
-    from agent.replay import replay_trip
-    from agent.trip import find_trip
+    from agent.model.errors import SkipCounter
+    from agent.model.stallmap import load_stall_map
 
     if not args.trips and not args.evaluation:
         raise InputError(None, "give trip directories or --evaluation FILE")

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -42,12 +42,12 @@ def add_parser(sub) -> None:
 def trip_passed_stalls(files) -> frozenset[str]:
     """The stalls that passed through a field of view, from the trip's GPS log, the vehicle
     file and the map (for a truth.json that does not list them)."""
-    from agent.errors import SkipCounter
-    from agent.evaluate import passed_stalls
-    from agent.geo.pose import PoseTrack
-    from agent.io.nmealog import read_nmea_log
-    from agent.io.stallmap import load_stall_map
-    from agent.vehicle import load_vehicle
+    from agent.car.geo.pose import PoseTrack
+    from agent.car.io.nmealog import read_nmea_log
+    from agent.lab.evaluate import passed_stalls
+    from agent.model.errors import SkipCounter
+    from agent.model.stallmap import load_stall_map
+    from agent.model.vehicle import load_vehicle
 
     vehicle = load_vehicle(files.vehicle)
     track = PoseTrack(None, vehicle.antenna_x_m, vehicle.antenna_y_m)
@@ -59,14 +59,14 @@ def trip_passed_stalls(files) -> frozenset[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.car.replay import replay_trip
+    from agent.car.trip import find_trip
     from agent.cli.progress import replay_progress
-    from agent.errors import SkipCounter
-    from agent.evaluate import evaluate_messages, format_table, to_json
-    from agent.io.stallmap import load_stall_map
-    from agent.io.truth import load_truth
-    from agent.messages import read_occupancy_messages
-    from agent.replay import replay_trip
-    from agent.trip import find_trip
+    from agent.lab.evaluate import evaluate_messages, format_table, to_json
+    from agent.lab.truth import load_truth
+    from agent.model.errors import SkipCounter
+    from agent.model.messages import read_occupancy_messages
+    from agent.model.stallmap import load_stall_map
 
     if args.messages and len(args.trips) > 1:
         raise InputError(args.messages, "--messages goes with a single trip")
@@ -104,8 +104,11 @@ def run(args: argparse.Namespace) -> int:
 def _run_pooled(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from agent.errors import SkipCounter
-    from agent.evaluate import (
+    from agent.car.geo.pose import PoseTrack
+    from agent.car.io.nmealog import read_nmea_log
+    from agent.car.replay import replay_trip
+    from agent.car.trip import find_trip
+    from agent.lab.evaluate import (
         TripReports,
         format_pool,
         last_reports,
@@ -113,14 +116,11 @@ def _run_pooled(args: argparse.Namespace) -> int:
         pool_evaluate,
         reliability,
     )
-    from agent.geo.pose import PoseTrack
-    from agent.io.nmealog import read_nmea_log
-    from agent.io.stallmap import load_stall_map
-    from agent.io.truth import load_truth
-    from agent.messages import read_messages
-    from agent.replay import replay_trip
-    from agent.trip import find_trip
-    from agent.vehicle import load_vehicle
+    from agent.lab.truth import load_truth
+    from agent.model.errors import SkipCounter
+    from agent.model.messages import read_messages
+    from agent.model.stallmap import load_stall_map
+    from agent.model.vehicle import load_vehicle
 
     trips = []
     for trip_dir in args.trips:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -141,7 +141,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="run the many-cars simulation and print the accuracy table",
     )
-    from agent.sim.fleet_options import add_arguments
+    from agent.lab.sim.fleet_options import add_arguments
 
     add_arguments(sim)
     p.set_defaults(func=run)
@@ -149,14 +149,14 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.simulate:
-        from agent.sim.fleet import run_from_args
+        from agent.lab.sim.fleet import run_from_args
 
         return run_from_args(args)
     if args.add_key:
         return _add_key(args)
-    from agent.errors import SkipCounter
-    from agent.fusion.calibration import load_calibration
-    from agent.fusion.service import FusionService, ServiceConfig, default_db_path
+    from agent.backend.service import FusionService, ServiceConfig, default_db_path
+    from agent.model.calibration import load_calibration
+    from agent.model.errors import SkipCounter
 
     if not args.calibration:
         raise InputError(None, "--calibration FILE is required (make one: parkagent calibrate)")
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     cal = load_calibration(args.calibration)
     stall_map = None
     if args.map:
-        from agent.io.stallmap import load_stall_map
+        from agent.model.stallmap import load_stall_map
 
         skips = SkipCounter()
         stall_map = load_stall_map(args.map, skips)
@@ -214,7 +214,7 @@ def _say_map_time(doc: dict, map_time: str) -> None:
     """Which time the map was predicted to, and a warning when that time is so long after
     the observations that every stall has decayed back to its prior (the map then says
     nothing the trips saw)."""
-    from agent.fusion.geojson import iso_utc
+    from agent.model.geojson import iso_utc
 
     seen = [f["properties"] for f in doc["features"] if f["properties"]["last_seen"]]
     if not seen:
@@ -232,7 +232,7 @@ def _say_map_time(doc: dict, map_time: str) -> None:
 
 
 def _add_key(args: argparse.Namespace) -> int:
-    from agent.fusion.auth import add_key
+    from agent.model.auth import add_key
 
     if not args.keys:
         raise InputError(None, "--add-key needs --keys FILE (created if missing)")

@@ -70,7 +70,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 VM_HINT = (
     "this kernel has no CAN (vcan): run the harness inside the test VM, e.g. "
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_ENV
     print(report.text, flush=True)
     if args.json:
-        from agent.io.atomic import write_atomic
+        from agent.model.atomic import write_atomic
 
         data = json.dumps(report.data, indent=1, default=str) + "\n"
         write_atomic(Path(args.json), data.encode(), fsync=False)
@@ -603,7 +603,7 @@ def median_host_minus_utc(gps_path: Path) -> float:
 def stretch_trip(trip, rate: float, out_dir: Path):
     """A copy of the trip played at ``rate`` (see the module docstring); returns its
     TripFiles. The radar log must be candump -L (what canplayer plays)."""
-    from agent.trip import find_trip
+    from agent.car.trip import find_trip
 
     out_dir.mkdir(parents=True, exist_ok=True)
     anchor_host = None
@@ -640,7 +640,7 @@ def stretch_trip(trip, rate: float, out_dir: Path):
 def slice_trip(src: str | Path, dst: str | Path, seconds: float) -> Path:
     """The first ``seconds`` of a trip (from its first radar frame) as a trip directory
     (radar.log and gps.nmea cut, vehicle and map copied)."""
-    from agent.trip import find_trip
+    from agent.car.trip import find_trip
 
     files = find_trip(src)
     dst = Path(dst)
@@ -671,7 +671,7 @@ def slice_trip(src: str | Path, dst: str | Path, seconds: float) -> Path:
 def shift_gps(trip, shift_s: float, out_path: Path):
     """The trip with its NMEA host prefixes shifted by ``shift_s`` (the radar clock shifted
     by -shift_s against the GPS): the sensitivity runs. Returns TripFiles."""
-    from agent.trip import find_trip
+    from agent.car.trip import find_trip
 
     with open(out_path, "w") as dst:
         for raw in trip.gps.read_text(errors="replace").splitlines():
@@ -701,9 +701,9 @@ def gps_schedule(gps_path: Path, t0_radar: float) -> list[tuple[float, str]]:
 
 def radar_frames(radar_path: Path):
     """The log's frames as one FrameBatch (all of them, in file order)."""
-    from agent.can_frames import FrameBatch
-    from agent.errors import SkipCounter
-    from agent.io.canlog import read_can_log
+    from agent.car.can_frames import FrameBatch
+    from agent.car.io.canlog import read_can_log
+    from agent.model.errors import SkipCounter
 
     return FrameBatch.concat(list(read_can_log(radar_path, SkipCounter())))
 
@@ -730,8 +730,8 @@ class FrameObserver(threading.Thread):
 
     def __init__(self, channel: str):
         # (imported here: numpy, which `parkagent --help` does not need)
-        from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
-        from agent.interfaces.socketcan import SO_RCVBUFFORCE
+        from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+        from agent.car.interfaces.socketcan import SO_RCVBUFFORCE
 
         super().__init__(name=f"observe-{channel}", daemon=True)
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
@@ -749,7 +749,7 @@ class FrameObserver(threading.Thread):
         self._halt = threading.Event()
 
     def run(self) -> None:
-        from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+        from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
 
         anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
         while not self._halt.is_set():
@@ -804,7 +804,7 @@ class PythonCanPlayer(threading.Thread):
     def run(self) -> None:
         import can
 
-        from agent.can_frames import split_key
+        from agent.car.can_frames import split_key
 
         f = self.frames
         rel = f.t - f.t[0]
@@ -841,7 +841,7 @@ class PythonCanPlayer(threading.Thread):
 
 
 def _raw_id(can_id) -> int:
-    from agent.can_frames import CAN_EFF_FLAG, split_key
+    from agent.car.can_frames import CAN_EFF_FLAG, split_key
 
     """struct can_frame's can_id of a FrameBatch id (the same but for ids > 0x7FF that
     lack the flag, which only a 29-bit frame can have)."""
@@ -1035,7 +1035,7 @@ def run_trip(
     log: Callable[[str], None] | None = None,
     first_s: float | None = None,
 ) -> Report:
-    from agent.trip import find_trip
+    from agent.car.trip import find_trip
 
     log = log or (lambda s: print(f"harness: {s}", file=sys.stderr, flush=True))
     t_begin = time.monotonic()
@@ -1079,8 +1079,8 @@ def run_trip(
         frames = radar_frames(trip.radar)
         import numpy as np
 
-        from agent.pipeline import FrontEnd
-        from agent.vehicle import load_vehicle
+        from agent.car.pipeline import FrontEnd
+        from agent.model.vehicle import load_vehicle
 
         profile_ids = FrontEnd(load_vehicle(trip.vehicle)).profile.can_ids()
         expected = int(np.isin(frames.can_id, np.asarray(profile_ids, np.uint32)).sum())
@@ -1127,8 +1127,8 @@ def run_trip(
         rc = daemon.terminate(timeout_s=max(60.0, timeout_s - (time.monotonic() - t_begin)))
         log(f"daemon exit {rc} {time.monotonic() - t_stop:.1f} s after SIGTERM")
         final = daemon.stats() or before_stop
-        from agent.errors import SkipCounter
-        from agent.sinks.spool import read_spool
+        from agent.car.sinks.spool import read_spool
+        from agent.model.errors import SkipCounter
 
         spool_skips = SkipCounter()
         live = read_spool(state / "spool", spool_skips) if (state / "spool").is_dir() else []
@@ -1156,7 +1156,7 @@ def run_trip(
 
 
 def _offline(trip, gps_shift_s: float = 0.0, workdir: Path | None = None) -> dict:
-    from agent.replay import replay_trip
+    from agent.car.replay import replay_trip
 
     files = trip
     if gps_shift_s:
@@ -1401,7 +1401,7 @@ class LoadDrive:
     TURN_S = 4.0
 
     def __init__(self, lat0: float = 42.30032, lon0: float = -83.70515):
-        from agent.geo.projection import UtmProjection
+        from agent.model.projection import UtmProjection
 
         self.proj = UtmProjection.for_point(lat0, lon0)
         self.x0, self.y0 = self.proj.forward(lat0, lon0)
@@ -1580,8 +1580,8 @@ def run_load(
     log: Callable[[str], None] | None = None,
 ) -> Report:
 
-    from agent.pipeline import FrontEnd
-    from agent.vehicle import load_vehicle
+    from agent.car.pipeline import FrontEnd
+    from agent.model.vehicle import load_vehicle
 
     log = log or (lambda s: print(f"harness: {s}", file=sys.stderr, flush=True))
     if shutil.which("ip") is None and _sysfs(channel, "type") is None:

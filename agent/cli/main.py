@@ -9,7 +9,7 @@ import sys
 import traceback
 
 from agent import __version__
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 # Subcommand modules, each with add_parser(subparsers) and run(args) -> int. Imported
 # lazily where they are heavy, so `parkagent --help` stays quick.

@@ -9,7 +9,7 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 # Signature verdicts, as the table shows them and the summary counts them.
 OK, FORGED, UNSIGNED, NO_KEY = "ok", "FORGED", "unsigned", "no key"
@@ -88,9 +88,9 @@ def parse_time(text: str, flag: str) -> float:
 def read_all(paths: list[str]) -> list[tuple[str, dict]]:
     """(where, message) of every file in turn; a directory is a spool (a torn tail there is
     reported, not fatal, as the fusion service takes it)."""
-    from agent.errors import SkipCounter
-    from agent.messages import read_occupancy_messages
-    from agent.sinks.spool import read_spool
+    from agent.car.sinks.spool import read_spool
+    from agent.model.errors import SkipCounter
+    from agent.model.messages import read_occupancy_messages
 
     out = []
     for p in map(Path, paths):
@@ -122,7 +122,7 @@ def keep(msg: dict, args, since: float | None, until: float | None) -> bool:
 
 
 def verdict(msg: dict, keys: dict[str, bytes]) -> str:
-    from agent.fusion.auth import FIELD, verify
+    from agent.model.auth import FIELD, verify
 
     if FIELD not in msg:
         return UNSIGNED
@@ -181,14 +181,14 @@ def table_lines(rows: list[tuple[dict, str | None]], stalls: list[str] | None) -
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.io.atomic import atomic_output
-    from agent.messages import encode
+    from agent.model.atomic import atomic_output
+    from agent.model.messages import encode
 
     since = parse_time(args.since, "--since") if args.since else None
     until = parse_time(args.until, "--until") if args.until else None
     keys = None
     if args.keys:
-        from agent.fusion.auth import load_keys
+        from agent.model.auth import load_keys
 
         keys = load_keys(args.keys)
     msgs = [m for _, m in read_all(args.files) if keep(m, args, since, until)]

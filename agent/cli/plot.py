@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -49,8 +49,8 @@ def run(args: argparse.Namespace) -> int:
         return _plot_fused(args)
     if not args.trip:
         raise InputError(None, "give a TRIP_DIR, or --fused MAP")
-    from agent.plot.trip import plot_trip
-    from agent.trip import find_trip
+    from agent.car.trip import find_trip
+    from agent.lab.plot.trip import plot_trip
 
     files = find_trip(args.trip)
     out = Path(args.out) if args.out else Path("out") / f"{files.name}.png"
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
 def _plot_fused(args: argparse.Namespace) -> int:
     if args.trip or args.messages or args.segment:
         raise InputError(None, "--fused draws a fused map: no TRIP_DIR, --messages or --segment")
-    from agent.plot.fused import plot_fused
+    from agent.lab.plot.fused import plot_fused
 
     out = Path(args.out) if args.out else Path("out") / f"{Path(args.fused).stem}.png"
     info = plot_fused(args.fused, out)

@@ -13,7 +13,7 @@ CANDUMP_LINE_BYTES = 40  # about one candump line: enough for a rough percentage
 
 
 def replay_progress(files, stream=None) -> Callable[[int], None] | None:
-    """A ``progress(frames)`` callback for agent.replay.replay_trip, by the share of the
+    """A ``progress(frames)`` callback for agent.car.replay.replay_trip, by the share of the
     radar log read (None when the log's size is unknown)."""
     stream = stream or sys.stderr
     try:

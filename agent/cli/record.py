@@ -14,7 +14,7 @@ import threading
 import time
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -62,9 +62,9 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import can  # noqa: F401 - loaded here, not in the reader thread while frames go by
 
-    from agent.interfaces.opening import first_open_error, first_open_failures
-    from agent.interfaces.socketcan import CanReader
-    from agent.io.candump import format_candump
+    from agent.car.interfaces.opening import first_open_error, first_open_failures
+    from agent.car.interfaces.socketcan import CanReader
+    from agent.car.io.candump import format_candump
 
     t_start = time.monotonic()
     deadline = t_start + args.duration if args.duration is not None else None
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     inbox: queue.Queue = queue.Queue(maxsize=8192)
     readers = [CanReader(args.channel, None, inbox, args.interface)]
     if args.gps_device:
-        from agent.interfaces.serialgps import SerialGpsReader
+        from agent.car.interfaces.serialgps import SerialGpsReader
 
         readers.append(SerialGpsReader(args.gps_device, args.baud, inbox))
     stop = threading.Event()

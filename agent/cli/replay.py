@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 SHIPPED = Path(__file__).resolve().parents[2] / "replay_logs"
 
@@ -97,8 +97,8 @@ class Signing:
         self.counters: dict = {}
 
     def for_vehicle(self, vehicle_id: str):
-        from agent.signing import message_signer
-        from agent.state import SeqCounter
+        from agent.model.signing import message_signer
+        from agent.model.state import SeqCounter
 
         if vehicle_id not in self.signers:
             self.signers[vehicle_id] = message_signer(self.key_file, vehicle_id)
@@ -113,12 +113,12 @@ class Signing:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agent.car.replay import replay_trip
+    from agent.car.trip import find_trip
     from agent.cli.progress import replay_progress
-    from agent.io.atomic import atomic_output
-    from agent.messages import MessageWriter
-    from agent.replay import replay_trip
-    from agent.trip import find_trip
-    from agent.vehicle import load_vehicle
+    from agent.model.atomic import atomic_output
+    from agent.model.messages import MessageWriter
+    from agent.model.vehicle import load_vehicle
 
     trips = [Path(t) for t in args.trips]
     if not trips:

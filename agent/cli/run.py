@@ -9,11 +9,11 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agent.errors import InputError
-from agent.signing import message_signer
+from agent.model.errors import InputError
+from agent.model.signing import message_signer
 
 if TYPE_CHECKING:
-    from agent.sinks.ownmap import OwnMapSink
+    from agent.car.sinks.ownmap import OwnMapSink
 
 
 def add_parser(sub) -> None:
@@ -132,8 +132,8 @@ def apply_flags(cfg, args: argparse.Namespace):
 def own_map_sink(cfg, state_dir: Path, spool_dir: Path, calibration, stall_map) -> OwnMapSink:
     """The car's own map of its passes, rebuilt from the spool (every message it emitted)
     so that a restart continues it rather than starting from the prior."""
-    from agent.sinks.ownmap import OwnMapSink
-    from agent.sinks.spool import read_spool
+    from agent.car.sinks.ownmap import OwnMapSink
+    from agent.car.sinks.spool import read_spool
 
     path = Path(cfg.own_map)
     sink = OwnMapSink(path if path.is_absolute() else state_dir / path, calibration, stall_map)
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGUSR1, lambda *_: status_event.set())
 
-    from agent.config import AgentConfig, load_config
+    from agent.car.config import AgentConfig, load_config
 
     cfg = load_config(args.config) if args.config else AgentConfig()
     cfg = apply_flags(cfg, args)
@@ -167,16 +167,16 @@ def run(args: argparse.Namespace) -> int:
     if not status_interval > 0:
         raise InputError(None, "--status-interval must be positive")
 
-    from agent.daemon import INBOX_BATCHES, Daemon, DaemonParts
-    from agent.errors import SkipCounter
-    from agent.interfaces.socketcan import CanReader
-    from agent.io.stallmap import load_stall_map
-    from agent.pipeline import FrontEnd, SegmentProcessor
-    from agent.sdnotify import Notifier
-    from agent.sinks import sinks_from_config
-    from agent.sinks.spool import last_spooled_seq
-    from agent.state import SeqCounter, default_state_dir
-    from agent.vehicle import load_vehicle
+    from agent.car.daemon import INBOX_BATCHES, Daemon, DaemonParts
+    from agent.car.interfaces.socketcan import CanReader
+    from agent.car.pipeline import FrontEnd, SegmentProcessor
+    from agent.car.sinks import sinks_from_config
+    from agent.car.sinks.spool import last_spooled_seq
+    from agent.model.errors import SkipCounter
+    from agent.model.sdnotify import Notifier
+    from agent.model.stallmap import load_stall_map
+    from agent.model.state import SeqCounter, default_state_dir
+    from agent.model.vehicle import load_vehicle
 
     vehicle = load_vehicle(cfg.vehicle_file)
     sign = message_signer(cfg.key_file, vehicle.vehicle_id) if cfg.key_file else None
@@ -185,8 +185,8 @@ def run(args: argparse.Namespace) -> int:
     # The detector's modules (scikit-learn...) are imported now, not at the first segment:
     # a broken install fails before READY, where systemd sees it, and the first segment
     # does not stall the worker for the import.
-    import agent.detect.occupancy  # noqa: F401
-    import agent.messages  # noqa: F401
+    import agent.car.detect.occupancy  # noqa: F401
+    import agent.model.messages  # noqa: F401
 
     state_dir = cfg.state_dir or default_state_dir()
     try:
@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(state_dir, f"cannot create the state directory: {e.strerror}") from None
     calibration = None
     if cfg.calibration_file:
-        from agent.fusion.calibration import load_calibration
+        from agent.model.calibration import load_calibration
 
         calibration = load_calibration(cfg.calibration_file)
     sinks = sinks_from_config(cfg.sinks, state_dir, where=cfg.where)
@@ -220,11 +220,11 @@ def run(args: argparse.Namespace) -> int:
             )
         ]
         if cfg.gps_source == "serial":
-            from agent.interfaces.serialgps import SerialGpsReader
+            from agent.car.interfaces.serialgps import SerialGpsReader
 
             readers.append(SerialGpsReader(cfg.gps_device, cfg.gps_baud, inbox))
         elif cfg.gps_source == "gpsd":
-            from agent.interfaces.gpsd import GpsdReader
+            from agent.car.interfaces.gpsd import GpsdReader
 
             readers.append(GpsdReader(cfg.gpsd_host, cfg.gpsd_port, inbox))
         parts = DaemonParts(front, processor, sinks, Notifier.from_env(), readers, inbox, sign=sign)

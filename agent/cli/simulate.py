@@ -38,7 +38,7 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     # scenes imports numpy and pyproj: only once this command is the one being run
-    from agent.sim.scenes import SCENES
+    from agent.lab.sim.scenes import SCENES
 
     p.epilog = "scenes:\n" + _scene_help()
 
@@ -96,7 +96,7 @@ def add_parser(sub) -> None:
 
 
 def _scene_help() -> str:
-    from agent.sim.scenes import scene_descriptions
+    from agent.lab.sim.scenes import scene_descriptions
 
     out = []
     for name, text in scene_descriptions().items():
@@ -113,13 +113,13 @@ def _usage(msg: str) -> int:
 
 def _parse_start(text: str | None) -> float | None:
     from agent.cli.times import parse_utc
-    from agent.sim.scenes import DEFAULT_T0
+    from agent.lab.sim.scenes import DEFAULT_T0
 
     return DEFAULT_T0 if text is None else parse_utc(text)
 
 
 def run(args: argparse.Namespace) -> int:
-    from agent.sim.scenes import SCENES, SceneOptions
+    from agent.lab.sim.scenes import SCENES, SceneOptions
 
     if args.list:
         print(_scene_help())
@@ -153,9 +153,9 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         return _usage(f"--out {out}: exists and is not a directory")
     # Heavy imports only now: `--help` and `--list` stay quick.
-    from agent.sim.canbus import BusParams
-    from agent.sim.gps_model import GpsParams
-    from agent.sim.trip import simulate_to_dir
+    from agent.lab.sim.canbus import BusParams
+    from agent.lab.sim.gps_model import GpsParams
+    from agent.lab.sim.trip import simulate_to_dir
 
     opt = SceneOptions(
         seed=args.seed,

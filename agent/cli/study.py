@@ -6,11 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from agent.errors import InputError
+from agent.model.errors import InputError
 
 
 def add_parser(sub) -> None:
-    from agent.study import DEFAULT_SEEDS
+    from agent.lab.study import DEFAULT_SEEDS
 
     p = sub.add_parser(
         "study",
@@ -63,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    from agent.study.progress import Progress
-    from agent.study.run import run_study
+    from agent.lab.study.progress import Progress
+    from agent.lab.study.run import run_study
 
     if args.seeds < 1:
         raise InputError("--seeds", "must be at least 1")

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.errors import SkipCounter
-from agent.interfaces.socketcan import CanReader
-from agent.io.canlog import read_can_log
-from agent.radar.decoder import RadarDecoder
-from agent.radar.detections import Detections
-from agent.radar.profile import load_profile
-from agent.vehicle import RadarProfileConfig
+from agent.car.interfaces.socketcan import CanReader
+from agent.car.io.canlog import read_can_log
+from agent.car.radar.decoder import RadarDecoder
+from agent.car.radar.detections import Detections
+from agent.car.radar.profile import load_profile
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import RadarProfileConfig
 
 pytestmark = pytest.mark.vcan
 SPEEDUP = 8.0

@@ -28,6 +28,10 @@ from pathlib import Path
 
 import pytest
 
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.pipeline import FrontEnd
+from agent.car.sinks.spool import read_spool
+from agent.car.trip import find_trip
 from agent.cli.harness import (
     DaemonProcess,
     GpsPlayer,
@@ -41,12 +45,8 @@ from agent.cli.harness import (
     radar_frames,
     stretch_trip,
 )
-from agent.errors import SkipCounter
-from agent.io.nmealog import read_nmea_log
-from agent.pipeline import FrontEnd
-from agent.sinks.spool import read_spool
-from agent.trip import find_trip
-from agent.vehicle import load_vehicle
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import load_vehicle
 
 pytestmark = pytest.mark.vcan
 REPO = Path(__file__).resolve().parents[2]

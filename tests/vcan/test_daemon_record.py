@@ -12,6 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
 from agent.cli.harness import (
     DaemonProcess,
     FrameObserver,
@@ -21,10 +24,7 @@ from agent.cli.harness import (
     radar_frames,
     slice_trip,
 )
-from agent.errors import SkipCounter
-from agent.io.nmealog import read_nmea_log
-from agent.replay import replay_trip
-from agent.trip import find_trip
+from agent.model.errors import SkipCounter
 
 pytestmark = pytest.mark.vcan
 PILOT = Path(__file__).resolve().parents[2] / "replay_logs" / "pilot"

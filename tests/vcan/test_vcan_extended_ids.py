@@ -17,15 +17,15 @@ import time
 import numpy as np
 import pytest
 
-from agent.can_frames import CAN_EFF_FLAG, FrameBatch
-from agent.errors import SkipCounter
-from agent.interfaces.socketcan import CanReader
-from agent.io.candump import format_candump
-from agent.io.canlog import read_can_log
-from agent.radar.decoder import R_UNKNOWN, RadarDecoder
-from agent.radar.detections import Detections
-from agent.radar.profile import load_profile
-from agent.vehicle import RadarProfileConfig
+from agent.car.can_frames import CAN_EFF_FLAG, FrameBatch
+from agent.car.interfaces.socketcan import CanReader
+from agent.car.io.candump import format_candump
+from agent.car.io.canlog import read_can_log
+from agent.car.radar.decoder import R_UNKNOWN, RadarDecoder
+from agent.car.radar.detections import Detections
+from agent.car.radar.profile import load_profile
+from agent.model.errors import SkipCounter
+from agent.model.vehicle import RadarProfileConfig
 
 pytestmark = pytest.mark.vcan
 N_FRAMES = 300

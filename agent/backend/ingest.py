@@ -1,0 +1,465 @@
+"""Ingestion: occupancy messages in, checked, fused and stored; rejects counted by kind.
+
+Every message, whatever carried it, goes through ``Ingestor.submit`` and gets one verdict:
+
+- ``malformed``: not one msgpack map, or not an occupancy message (docs/formats.md
+  §6 (messages): schema, vehicle_id, seq, segment times, stall judgements) — the reason is
+  counted too;
+- ``unknown_vehicle``: its vehicle_id has no key in the key file;
+- ``forged``: no ``hmac`` or a wrong one (``agent.model.auth``);
+- ``replayed``: a report with this (vehicle_id, seq) is stored already (seq counts up per
+  vehicle and never repeats, docs/formats.md §6 (messages), so a second one is a replay, or the
+  same message once over the air and once from the spool);
+- ``accepted``: stored, and its stall judgements fused into the beliefs.
+
+The checks run in that order, so an unsigned or forged message cannot make a genuine
+report count as a replay, and nothing a forger sends reaches the beliefs.
+
+Sources: ``DatagramSource`` (a bound UDP or Unix datagram socket: one message per
+datagram, as ``agent.car.sinks.datagram`` sends them) and ``SpoolReader`` (spool files, as
+``agent.car.sinks.spool`` writes them on the vehicle, copied or synced into a directory the
+service watches; read incrementally, the read offset kept in the database).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import socket
+import stat
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import msgpack
+
+from agent.backend.store import FusionStore
+from agent.model import auth
+from agent.model.belief import BeliefMap
+from agent.model.errors import InputError
+from agent.model.messages import SCHEMA
+
+MAX_DATAGRAM = 65536
+MAX_ID_LEN = 64
+MAX_STALLS = 10000
+MAX_SEGMENT_S = 86400.0
+KINDS = ("accepted", "malformed", "unknown_vehicle", "forged", "replayed")
+
+
+# ---------------------------------------------------------------------- validation
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_id(v) -> bool:
+    return isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN and v.isprintable() and v.strip() == v
+
+
+def validate(msg) -> str | None:
+    """None for a well-formed occupancy message, else why not (a counter reason)."""
+    if not isinstance(msg, dict):
+        return "not a map"
+    if msg.get("schema") != SCHEMA:
+        return "wrong or missing schema"
+    if not _is_id(msg.get("vehicle_id")):
+        return "bad vehicle_id"
+    seq = msg.get("seq")
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 2**63:
+        return "bad seq"
+    seg = msg.get("segment")
+    if not isinstance(seg, dict):
+        return "no segment"
+    t0, t1 = seg.get("t_start"), seg.get("t_end")
+    if not (_is_num(t0) and _is_num(t1)) or t0 <= 0:
+        return "bad segment times"
+    if not 0.0 <= t1 - t0 <= MAX_SEGMENT_S:
+        return "bad segment times"
+    stalls = msg.get("stalls")
+    if not isinstance(stalls, list) or len(stalls) > MAX_STALLS:
+        return "bad stalls"
+    seen = set()
+    for s in stalls:
+        if not isinstance(s, dict) or not _is_id(s.get("id")):
+            return "bad stall"
+        if not isinstance(s.get("occupied"), bool):
+            return "bad stall"
+        p = s.get("p_occupied")
+        if p is not None and not (_is_num(p) and 0.0 <= p <= 1.0):
+            return "bad stall"
+        if s["id"] in seen:
+            return "duplicate stall"
+        seen.add(s["id"])
+    for key in ("gaps", "clusters"):
+        if key in msg and not isinstance(msg[key], list):
+            return f"bad {key}"
+    return None
+
+
+def decode_datagram(data: bytes) -> tuple[object, str | None]:
+    """(the one msgpack object of a datagram, None) or (None, why it is not one)."""
+    if not data:
+        return None, "empty datagram"
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=False), None
+    except msgpack.ExtraData:
+        return None, "trailing bytes after the message"
+    except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
+        return None, "not msgpack"
+
+
+# ------------------------------------------------------------------------ ingestor
+
+
+@dataclass(frozen=True)
+class Verdict:
+    kind: str  # one of KINDS
+    reason: str = ""
+    vehicle_id: str | None = None
+    seq: int | None = None
+
+
+class Ingestor:
+    """Checks, stores and fuses messages. ``submit`` must run inside
+    ``store.transaction()``; what it counted becomes visible (and durable) at commit.
+
+    ``keys`` (vehicle_id -> key) may be replaced at any time (a reloaded key file).
+    ``stall_ids``: the map's stalls; a judgement of any other stall is still fused (the
+    map may be older than the vehicles') and counted as "stall not in map".
+    ``max_future_s``: a segment ending further than this ahead of ``clock()`` is malformed
+    (a vehicle with a broken clock would otherwise pin the beliefs in the future).
+    """
+
+    def __init__(
+        self,
+        store: FusionStore,
+        keys: dict[str, bytes],
+        beliefs: BeliefMap,
+        stall_ids: set[str] | None = None,
+        clock: Callable[[], float] = time.time,
+        max_future_s: float | None = 600.0,
+    ):
+        self.store = store
+        self.keys = keys
+        self.beliefs = beliefs
+        beliefs.keep_revisions = True  # earlier observations weighed again are stored
+        self.stall_ids = stall_ids
+        self.clock = clock
+        self.max_future_s = max_future_s
+        self.session: Counter[str] = Counter()  # this process's verdicts (committed or not)
+        self.changed: set[str] = set()  # stalls whose stored belief changed (take_changed)
+
+    def restore(self) -> int:
+        """Loads the beliefs and their recent history from the database (after a start)."""
+        from agent.model.belief import Belief
+
+        n = 0
+        for sid, p, t, nobs, last_judged, _, _ in self.store.beliefs():
+            b = Belief(
+                float(p),
+                None if t is None else float(t),
+                int(nobs),
+                None if last_judged is None else bool(last_judged),
+            )
+            horizon = self.beliefs.model_for(sid).markov.horizon_s()
+            hist = []
+            if b.t is not None:
+                since = b.t - horizon if math.isfinite(horizon) else -math.inf
+                hist = self.store.history(sid, since)
+            self.beliefs.restore(sid, b, hist)
+            n += 1
+        # The recent messages, to be weighed again when later ones come.
+        latest = max((b.t for b in self.beliefs.beliefs.values() if b.t is not None), default=None)
+        if latest is not None:
+            horizons = [
+                self.beliefs.model_for(sid).markov.horizon_s() for sid in self.beliefs.beliefs
+            ]
+            since = latest - min(max(horizons, default=0.0), 86400.0)
+            for key, (t, stalls) in self.store.recent_messages(since).items():
+                self.beliefs.restore_message(key, t, stalls)
+        return n
+
+    def take_changed(self) -> set[str]:
+        """The stalls whose stored belief changed since the last call (the service calls
+        it after each commit: the map page's change cursor)."""
+        out, self.changed = self.changed, set()
+        return out
+
+    def _count(self, kind: str, reason: str = "") -> None:
+        self.store.bump(kind)
+        if reason:
+            self.store.bump(f"{kind}: {reason}")
+        self.session[kind] += 1
+
+    def reject(self, kind: str, reason: str, vid=None, seq=None) -> Verdict:
+        self._count(kind, reason)
+        return Verdict(kind, reason, vid, seq)
+
+    def _replay_reason(self, msg: dict) -> str:
+        """A copy of the stored report (the same report over the air and from the spool,
+        or a captured message sent again) or, worse, the seq used again for other content
+        (a vehicle whose seq counter went back, or a leaked key)."""
+        body = self.store.report_body(msg["vehicle_id"], msg["seq"])
+        try:
+            same = body is not None and msgpack.unpackb(body, raw=False) == msg
+        except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
+            same = False
+        return "copy of a stored report" if same else "seq reused for other content"
+
+    def submit(self, data: bytes, source: str, msg=None, decode_error: str | None = None):
+        """One message: its bytes as received and, if the caller decoded it already (a
+        spool record), the decoded object."""
+        if msg is None and decode_error is None:
+            msg, decode_error = decode_datagram(data)
+        if decode_error is not None:
+            return self.reject("malformed", decode_error)
+        reason = validate(msg)
+        if reason is not None:
+            return self.reject("malformed", reason)
+        vid, seq = msg["vehicle_id"], msg["seq"]
+        seg = msg["segment"]
+        t_end = float(seg["t_end"])
+        if self.max_future_s is not None and t_end > self.clock() + self.max_future_s:
+            return self.reject("malformed", "segment ends in the future", vid, seq)
+        key = self.keys.get(vid)
+        if key is None:
+            return self.reject("unknown_vehicle", "no key for the vehicle", vid, seq)
+        if auth.FIELD not in msg:
+            return self.reject("forged", "not signed", vid, seq)
+        if not auth.verify(msg, key):
+            return self.reject("forged", "bad hmac", vid, seq)
+        stalls = msg["stalls"]
+        if not self.store.insert_report(
+            vid, seq, self.clock(), float(seg["t_start"]), t_end, source, len(stalls), data
+        ):
+            return self.reject("replayed", self._replay_reason(msg), vid, seq)
+        obs, rows = [], []
+        for s, f in zip(stalls, self.beliefs.fuse_message(msg), strict=True):
+            b = f.belief
+            obs.append(
+                (f.stall_id, t_end, int(s["occupied"]), s.get("p_occupied"), vid, seq)
+                + (f.l_occ, f.l_free, f.weight)
+            )
+            rows.append(
+                (f.stall_id, b.p_occupied, b.t, b.observations, int(s["occupied"]), vid, seq)
+            )
+        self.store.insert_observations(obs)
+        self.store.put_beliefs(rows)
+        self.changed.update(r[0] for r in rows)
+        revs = self.beliefs.take_revisions()
+        if revs:
+            # Earlier messages weighed again: their observations and their stalls' beliefs.
+            self.store.revise_observations(
+                (r.l_occ, r.l_free, r.weight, r.stall_id, r.t, r.key[0], r.key[1]) for r in revs
+            )
+            mine = {s["id"] for s in stalls}
+            revised = sorted({r.stall_id for r in revs} - mine)
+            self.changed.update(revised)
+            self.store.revise_beliefs(
+                (b.p_occupied, b.t, b.observations, sid)
+                for sid in revised
+                for b in [self.beliefs.belief(sid)]
+            )
+        if self.stall_ids is not None:
+            unknown = sum(1 for s in stalls if s["id"] not in self.stall_ids)
+            if unknown:
+                self.store.bump("stalls not in map", unknown)
+        self.store.bump("observations", len(stalls))
+        self._count("accepted")
+        return Verdict("accepted", "", vid, seq)
+
+
+# ------------------------------------------------------------------ datagram sources
+
+
+def parse_udp_address(text: str) -> tuple[int, tuple]:
+    """'HOST:PORT', '[V6]:PORT' or udp://... -> (family, sockaddr). Numeric hosts only."""
+    spec = text if "://" in text else f"udp://{text}"
+    parts = urlsplit(spec)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "udp" or parts.hostname is None or port is None:
+        raise ValueError(f"{text}: expected HOST:PORT (numeric host), e.g. 127.0.0.1:5005")
+    try:
+        info = socket.getaddrinfo(
+            parts.hostname, port, 0, socket.SOCK_DGRAM, 0, socket.AI_NUMERICHOST
+        )
+    except socket.gaierror:
+        raise ValueError(f"{text}: the host must be a numeric IP address") from None
+    return info[0][0], info[0][4]
+
+
+def _unix_address(text: str) -> str | bytes:
+    spec = text[len("unix://") :] if text.startswith("unix://") else text
+    if spec.startswith("@"):
+        return b"\0" + spec[1:].encode()
+    if not spec:
+        raise ValueError(f"{text}: expected a socket path or @abstract-name")
+    return spec
+
+
+class DatagramSource:
+    """A bound datagram socket, read without blocking."""
+
+    def __init__(self, kind: str, spec: str, rcvbuf: int = 4 << 20):
+        self.kind = kind
+        self.spec = spec
+        self.received = 0
+        self._path: str | None = None
+        if kind == "udp":
+            family, addr = parse_udp_address(spec)
+            sock = socket.socket(family, socket.SOCK_DGRAM)
+        elif kind == "unix":
+            addr = _unix_address(spec)
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            if isinstance(addr, str):
+                with contextlib.suppress(FileNotFoundError):
+                    if stat.S_ISSOCK(os.lstat(addr).st_mode):
+                        os.unlink(addr)  # a socket file left by an earlier run
+                self._path = addr
+        else:
+            raise ValueError(f"unknown datagram source kind {kind!r}")
+        try:
+            with contextlib.suppress(OSError):
+                # Bursts (a fleet's spools flushed at once) must not overflow the queue.
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            sock.bind(addr)
+            sock.setblocking(False)
+        except OSError as e:
+            sock.close()
+            raise InputError(spec, f"cannot bind the {kind} socket: {e.strerror}") from None
+        self.sock = sock
+
+    @property
+    def address(self) -> str:
+        """The bound address as a person (or a test) would name it."""
+        a = self.sock.getsockname()
+        if self.kind == "udp":
+            host, port = a[0], a[1]
+            return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        if isinstance(a, bytes):
+            return "@" + a[1:].decode(errors="replace")
+        return a
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def recv_batch(self, max_n: int) -> list[tuple[bytes, bool]]:
+        """Up to ``max_n`` waiting datagrams: (bytes, truncated)."""
+        out = []
+        for _ in range(max_n):
+            try:
+                data, _, flags, _ = self.sock.recvmsg(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break  # ECONNREFUSED from an ICMP error on a UDP socket: nothing to read
+            out.append((data, bool(flags & socket.MSG_TRUNC)))
+        self.received += len(out)
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+        if self._path is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self._path)
+
+
+# ---------------------------------------------------------------------- spool files
+
+
+class SpoolReader:
+    """Reads new records from the spool files under some directories.
+
+    A file is read from where the last scan stopped (``spool_progress`` in the database,
+    committed with the reports it yielded). A record cut off at the end of a file is left
+    for the next scan, since the writer may be writing it; if the file has not changed for
+    ``settle_s`` the tail is torn for good (a crash on the vehicle) and counted once as
+    malformed. A record that is not a map, or bytes that are not msgpack, end the file's
+    usable part (the spool writer starts a new file after a failed write): counted once as
+    malformed. A file replaced by another of the same name (new inode) or truncated is
+    read again from the start; its records then count as replays.
+    """
+
+    def __init__(self, directories: list[Path], settle_s: float = 60.0, batch: int = 500):
+        self.directories = [Path(d) for d in directories]
+        self.settle_s = settle_s
+        self.batch = batch
+        self.files_seen = 0
+
+    def files(self) -> list[Path]:
+        out = []
+        for d in self.directories:
+            try:
+                out.extend(p for p in d.rglob("*.msgpack") if p.is_file())
+            except OSError:
+                continue  # the directory vanished (an unmounted share): next scan
+        return sorted(out)
+
+    def scan(self, ingestor: Ingestor, now: float | None = None) -> int:
+        """Processes up to ``batch`` records; returns how many. Run inside a transaction.
+        Call again while it returns ``batch``."""
+        store = ingestor.store
+        now = time.time() if now is None else now
+        done = 0
+        files = self.files()
+        self.files_seen = len(files)
+        for path in files:
+            if done >= self.batch:
+                break
+            try:
+                st = path.stat()
+            except OSError:
+                continue
+            key = str(path.resolve())
+            prog = store.spool_progress(key)
+            offset, torn = 0, False
+            if prog is not None:
+                dev, ino, p_off, p_size, p_torn = prog
+                if (dev, ino) == (st.st_dev, st.st_ino) and st.st_size >= p_off:
+                    offset, torn = p_off, bool(p_torn)
+                    if torn or (st.st_size == p_size and offset == st.st_size):
+                        continue
+            if st.st_size == offset:
+                continue
+            try:
+                with open(path, "rb") as f:
+                    f.seek(offset)
+                    data = f.read()
+            except OSError:
+                continue
+            unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
+            unpacker.feed(data)
+            pos = 0
+            while done < self.batch:
+                try:
+                    obj = unpacker.unpack()
+                except msgpack.OutOfData:
+                    break
+                except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
+                    ingestor.reject("malformed", "spool: damaged record")
+                    torn = True
+                    break
+                end = unpacker.tell()
+                if not isinstance(obj, dict):
+                    ingestor.reject("malformed", "spool: damaged record")
+                    torn = True
+                    break
+                ingestor.submit(data[pos:end], "spool", msg=obj)
+                pos = end
+                done += 1
+            # An incomplete record at the end: the writer's next bytes, or torn for good
+            # once the file has stopped changing.
+            stale = now - st.st_mtime > self.settle_s
+            if not torn and pos < len(data) and done < self.batch and stale:
+                ingestor.reject("malformed", "spool: torn tail")
+                torn = True
+            store.set_spool_progress(key, st.st_dev, st.st_ino, offset + pos, st.st_size, torn)
+        return done

@@ -1,0 +1,1 @@
+"""The car's agent: sources, front end, detection, messages, sinks."""

@@ -1,0 +1,146 @@
+"""The daemon's configuration file (/etc/parkagent/agent.toml; keys documented in
+systemd/parkagent.toml.example). Command-line flags override it.
+
+A mistake in the file (an unknown section or key, a wrong type, a value out of range)
+stops the agent at start with one line naming the file and the key (exit status 2),
+rather than running with a silently ignored setting: a typo in ``[gps] device`` would
+otherwise look like a dead receiver. The ``[sinks]`` table is checked by
+``agent.car.sinks.sinks_from_config``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent.car.sinks import SINK_KEYS
+from agent.model.errors import InputError
+from agent.model.tomlkeys import check_tables
+
+
+@dataclass
+class AgentConfig:
+    vehicle_file: Path | None = None
+    map_file: Path | None = None
+    state_dir: Path | None = None
+    can_interface: str = "socketcan"
+    can_channel: str = "can0"
+    can_bitrate: int | None = None
+    gps_source: str = "serial"  # serial | gpsd | none
+    gps_device: str = "/dev/ttyUSB0"
+    gps_baud: int = 9600
+    gpsd_host: str = "127.0.0.1"
+    gpsd_port: int = 2947
+    gps_loss_s: float = 3.0
+    key_file: Path | None = None  # the vehicle's HMAC key (agent.model.auth's key file)
+    calibration_file: Path | None = None  # measured error rates: the car keeps its own map
+    own_map: str = "own_map.geojson"  # relative to the state directory
+    sinks: dict = field(default_factory=lambda: {"spool": True})
+    where: str = "<defaults>"
+
+
+# section -> key -> (attribute, accepted types, check or None)
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _port(v) -> bool:
+    return 0 < v < 65536
+
+
+def _nonempty(v) -> bool:
+    return bool(v.strip())
+
+
+_KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
+    "vehicle": {"file": ("vehicle_file", (str,), _nonempty)},
+    "map": {"file": ("map_file", (str,), None)},
+    "state": {"dir": ("state_dir", (str,), None)},
+    "can": {
+        "interface": ("can_interface", (str,), _nonempty),
+        "channel": ("can_channel", (str,), _nonempty),
+        "bitrate": ("can_bitrate", (int,), _positive),
+    },
+    "gps": {
+        "source": ("gps_source", (str,), lambda v: v in ("serial", "gpsd", "none")),
+        "device": ("gps_device", (str,), _nonempty),
+        "baud": ("gps_baud", (int,), _positive),
+        "host": ("gpsd_host", (str,), _nonempty),
+        "port": ("gpsd_port", (int,), _port),
+        "loss_s": ("gps_loss_s", (int, float), _positive),
+    },
+    "auth": {"key_file": ("key_file", (str,), None)},
+    "fusion": {
+        "calibration": ("calibration_file", (str,), None),
+        "own_map": ("own_map", (str,), _nonempty),
+    },
+}
+_WANT = {
+    "source": "serial, gpsd or none",
+    "bitrate": "a positive integer (bit/s)",
+    "baud": "a positive integer",
+    "port": "a port number 1..65535",
+    "loss_s": "a positive number of seconds",
+}
+
+
+def load_config(path: str | Path) -> AgentConfig:
+    path = Path(path)
+    text = ""
+    try:
+        text = path.read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a directory, not a config file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(path, f"not valid TOML: {e}") from None
+    return parse_config(doc, path, text)
+
+
+def parse_config(doc: dict, path: str | Path, text: str = "") -> AgentConfig:
+    """``text``: the file's text, for the line of an unknown key."""
+    path = Path(path)
+    where = str(path)
+    cfg = AgentConfig(where=where)
+    base = path.parent
+
+    def rel(p: str) -> Path:
+        q = Path(p)
+        return q if q.is_absolute() else base / q
+
+    for section in (*_KEYS, "sinks"):
+        if not isinstance(doc.get(section, {}), dict):
+            raise InputError(path, f"{section} must be a table ([{section}])")
+    check_tables(doc, {**_KEYS, "sinks": {k: "" for k in SINK_KEYS}}, path, text)
+    for section, keys in _KEYS.items():
+        table = doc.get(section, {})
+        for key, (attr, types, check) in keys.items():
+            if key not in table:
+                continue
+            v = table[key]
+            if isinstance(v, bool) or not isinstance(v, types):
+                want = " or ".join(t.__name__ for t in types)
+                raise InputError(
+                    path, f"[{section}] {key} must be {want}, not {type(v).__name__} {v!r}"
+                )
+            if check is not None and not check(v):
+                raise InputError(
+                    path, f"[{section}] {key} must be {_WANT.get(key, 'non-empty')}, not {v!r}"
+                )
+            if attr in ("vehicle_file", "map_file", "key_file", "calibration_file"):
+                v = rel(v) if v else None
+            elif attr == "state_dir":
+                v = Path(v) if v else None
+            elif attr == "gps_loss_s":
+                v = float(v)
+            setattr(cfg, attr, v)
+    if "sinks" in doc:
+        if not isinstance(doc["sinks"], dict):
+            raise InputError(path, "sinks must be a table ([sinks])")
+        cfg.sinks = dict(doc["sinks"])
+    return cfg

@@ -1,0 +1,159 @@
+/*
+ * The detection's compiled kernels, loaded through ctypes by agent/car/detect/kernels.py (the
+ * Python module around them is empty). Each has a numpy twin in the module that calls it,
+ * with the same arithmetic, operation for operation, so that the two give the same answer;
+ * the tests compare them. Built with -ffp-contract=off: a fused multiply-add would round a
+ * squared distance differently from numpy and move a point lying on an edge across it.
+ *
+ * parkagent_disc_sums: the disc sums of agent/car/detect/meanshift.py (_DiscIndex._sums), one
+ * query at a time. The numpy version spends ~80 % of its time gathering the samples of the
+ * boundary band (the cells the circle's edge may cross) into temporaries and summing them
+ * with reduceat: ~30 ns a sample in memory traffic for ~2 ns of arithmetic. Here each band
+ * sample is read once from the sorted arrays, tested and added in registers. The same
+ * neighbour sets: the cells' classification and the exact test are the same float
+ * expressions. (The sums can differ in their last bits: numpy's reduceat adds pairwise,
+ * this adds in turn; the identity weights and counts, integers, are exact either way.)
+ *
+ * parkagent_seen_mask: agent/car/detect/observed.py's seen_mask, the OR over (point, pose,
+ * sensor) of "inside the sensor's range and field of view". numpy tests each triple within
+ * reach in ~90 ns of temporaries; a line close to the path, in the gaps between the
+ * wedges, meets ~10^6 of them. Here a triple costs a few ns and a point stops at its first
+ * hit.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+
+#define NV 5 /* x, y, w1, w2, 1 */
+
+static inline int64_t clip64(int64_t v, int64_t a, int64_t b)
+{
+    /* np.minimum(np.maximum(v, a), b) */
+    if (v < a)
+        v = a;
+    if (v > b)
+        v = b;
+    return v;
+}
+
+static inline void band(const double *xy, const double *vals, int64_t k0, int64_t k1, double cx,
+                        double cy, double h2, double *acc)
+{
+    for (int64_t k = k0; k < k1; k++) {
+        double dx = xy[2 * k] - cx;
+        double dy = xy[2 * k + 1] - cy;
+        /* branch-free: about half the band is inside, a branch would mispredict half
+         * the time. v * 1.0 is v and acc + v * 0.0 is acc, bit for bit. */
+        double in = (double)(dx * dx + dy * dy <= h2);
+        const double *v = vals + NV * k;
+        for (int c = 0; c < NV; c++)
+            acc[c] += v[c] * in;
+    }
+}
+
+/* For each of the m queries C (m, 2): sums (m, 5) of (x, y, w1, w2, 1) over the samples
+ * within h. The tables are _DiscIndex's: xy (n, 2) and vals (n, 5) in cell order, pre
+ * (n + 1, 5) the prefix sums of vals, cs the cells' first sample, and per strip (ntab of
+ * them, padded) lo, hi, off and empty. */
+void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const double *vals,
+                        const double *pre, const int64_t *cs, const int64_t *lo,
+                        const int64_t *hi, const int64_t *off, const uint8_t *empty,
+                        int64_t ntab, double h, double h2, double s, double inv_t, double eps,
+                        double K, int64_t pad, int64_t ncol, double *tot)
+{
+    for (int64_t q = 0; q < m; q++) {
+        double cx = C[2 * q], cy = C[2 * q + 1];
+        double in[NV] = {0}, lo_b[NV] = {0}, hi_b[NV] = {0};
+        int64_t j0 = (int64_t)floor((cx - h - eps) / s) + pad;
+        double cyt = cy * inv_t + K;
+        for (int64_t c = 0; c < ncol; c++) {
+            int64_t j = j0 + c;
+            if (j < 0 || j >= ntab || empty[j])
+                continue; /* no samples there (beyond the table: a query off the cloud) */
+            double u = cx - (double)(j - pad) * s;
+            double dxn = fmax(fmax(u - (s + eps), -u - eps), 0.0);
+            double dxf = fmax(u, s - u) + eps;
+            double a_max = sqrt(fmax(h2 - dxn * dxn, 0.0)) * inv_t + eps * inv_t;
+            if (dxn > h)
+                a_max = -1.0;
+            double a_min = sqrt(fmax(h2 - dxf * dxf, 0.0)) * inv_t - eps * inv_t;
+            int64_t l = lo[j], hh = hi[j], o = off[j];
+            int64_t r_in0 = clip64((int64_t)ceil(cyt - a_min), l, hh);
+            int64_t r_in1 = clip64((int64_t)(cyt + a_min), r_in0, hh);
+            int64_t r_out0 = clip64((int64_t)(cyt - a_max), l, r_in0);
+            int64_t r_out1 = clip64((int64_t)(cyt + a_max) + 1, r_in1, hh);
+            int64_t ia = cs[r_out0 + o], ib = cs[r_in0 + o];
+            int64_t ic = cs[r_in1 + o], id = cs[r_out1 + o];
+            const double *pc = pre + NV * ic, *pb = pre + NV * ib;
+            for (int k = 0; k < NV; k++)
+                in[k] += pc[k] - pb[k];
+            band(xy, vals, ia, ib, cx, cy, h2, lo_b);
+            band(xy, vals, ic, id, cx, cy, h2, hi_b);
+        }
+        double *out = tot + NV * q;
+        for (int k = 0; k < NV; k++)
+            out[k] = (in[k] + lo_b[k]) + hi_b[k];
+    }
+}
+
+/* numpy's float remainder (npy_divmod): the result has the divisor's sign */
+static inline double py_mod(double a, double b)
+{
+    double mod = fmod(a, b);
+    if (mod != 0.0) {
+        if ((b < 0) != (mod < 0))
+            mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+/* For each of the m points xy (m, 2): whether some pose (px, py, with cp = cos(-heading),
+ * sp = sin(-heading)), tried in the given order of n pose indices, had some sensor (k rows
+ * of x, y, yaw, range, half fov) seeing it. reach2: a squared distance from the pose beyond
+ * which no sensor reaches (conservative; the exact test decides). */
+void parkagent_seen_mask(int64_t m, const double *xy, int64_t n, const double *px,
+                         const double *py, const double *cp, const double *sp,
+                         const int64_t *order, int64_t k, const double *sensors, double reach2,
+                         uint8_t *seen)
+{
+    const double pi = 3.141592653589793, two_pi = 2 * 3.141592653589793;
+    for (int64_t i = 0; i < m; i++) {
+        double qx = xy[2 * i], qy = xy[2 * i + 1];
+        uint8_t hit = 0;
+        for (int64_t a = 0; a < n && !hit; a++) {
+            int64_t j = order[a];
+            double x = qx - px[j];
+            double y = qy - py[j];
+            if (x * x + y * y > reach2)
+                continue;
+            double c = cp[j], s = sp[j];
+            double fwd = c * x - s * y;
+            double left = s * x + c * y;
+            for (int64_t q = 0; q < k; q++) {
+                const double *sn = sensors + 5 * q;
+                double dx = fwd - sn[0];
+                double dy = left - sn[1];
+                if (dx * dx + dy * dy <= sn[3] * sn[3]) {
+                    double az = atan2(dy, dx) - sn[2];
+                    az = py_mod(az + pi, two_pi) - pi;
+                    if (fabs(az) <= sn[4]) {
+                        hit = 1;
+                        break;
+                    }
+                }
+            }
+        }
+        seen[i] = hit;
+    }
+}
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernels",
+    "The compiled kernels of agent.car.detect (called through ctypes: agent.car.detect.kernels).", -1,
+    NULL,
+};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }

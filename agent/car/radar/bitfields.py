@@ -1,0 +1,205 @@
+"""Vectorized DBC signal extraction and packing on uint8 [n, 8] payload arrays.
+
+cantools decodes one frame at a time through Python objects: about 10 us per frame, too slow
+for a replay at 100x real time. Here a signal is a shift and a mask on one 64-bit word per
+frame, so a whole batch of frames decodes in a few numpy operations.
+
+Bit numbering (as in DBC files):
+- little-endian (Intel, ``@1``): the start bit is the LSB, bit ``8 * byte + k`` where k counts
+  from the byte's LSB; the signal grows towards higher bytes.
+- big-endian (Motorola, ``@0``): the start bit is the MSB, numbered the same way; the signal
+  grows towards the LSB of the byte, then on into the MSB of the next byte.
+Reading the 8 bytes as one big-endian word makes a Motorola signal a contiguous run of bits
+(its LSB sits at word bit ``(7 - start // 8) * 8 + start % 8 - length + 1``); reading them as
+one little-endian word does the same for an Intel signal (its LSB is word bit ``start``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.car.can_frames import frame_key
+
+_U64_ALL = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
+
+
+@dataclass(frozen=True)
+class BitField:
+    """One integer signal of a CAN payload, with its physical scaling."""
+
+    name: str
+    start: int  # DBC start bit (MSB for big-endian, LSB for little-endian)
+    length: int  # bits, 1..64
+    big_endian: bool
+    signed: bool = False
+    scale: float = 1.0
+    offset: float = 0.0
+    minimum: float | None = None  # physical range from the DBC, for clipping when packing
+    maximum: float | None = None
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.length <= 64:
+            raise ValueError(f"{self.name}: length {self.length} not in 1..64")
+        if self.lsb < 0 or self.lsb + self.length > 64:
+            raise ValueError(f"{self.name}: does not fit in 8 bytes")
+
+    @staticmethod
+    def from_signal(sig) -> BitField:
+        """From a cantools ``Signal`` (start, length, byte_order, is_signed, scale, offset)."""
+        if getattr(sig, "is_float", False):
+            raise ValueError(f"{sig.name}: float signals are not supported")
+        return BitField(
+            name=sig.name,
+            start=int(sig.start),
+            length=int(sig.length),
+            big_endian=sig.byte_order == "big_endian",
+            signed=bool(sig.is_signed),
+            scale=float(sig.scale),
+            offset=float(sig.offset),
+            minimum=None if sig.minimum is None else float(sig.minimum),
+            maximum=None if sig.maximum is None else float(sig.maximum),
+        )
+
+    @property
+    def lsb(self) -> int:
+        """Bit index of the signal's LSB in the 64-bit word (big- or little-endian read)."""
+        if self.big_endian:
+            return (7 - self.start // 8) * 8 + self.start % 8 - self.length + 1
+        return self.start
+
+    @property
+    def n_bytes(self) -> int:
+        """The payload length a frame needs to carry this signal completely."""
+        if self.big_endian:
+            # The LSB's byte, counted from the front of the payload.
+            return 8 - self.lsb // 8
+        return (self.start + self.length - 1) // 8 + 1
+
+    @property
+    def mask(self) -> np.uint64:
+        return _U64_ALL if self.length == 64 else np.uint64((1 << self.length) - 1)
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (self.length - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
+
+    def raw(self, data: np.ndarray) -> np.ndarray:
+        """Raw integer values (int64; two's complement applied for signed signals)."""
+        return self.raw_from_word(_word(data, self.big_endian))
+
+    def raw_from_word(self, word: np.ndarray) -> np.ndarray:
+        u = (word >> np.uint64(self.lsb)) & self.mask
+        if self.length == 64 and not self.signed:
+            # Values >= 2**63 do not fit int64: such signals are not used by any radar we know.
+            return u.astype(np.int64)
+        v = u.astype(np.int64)
+        if self.signed:
+            v = np.where(v >= (1 << (self.length - 1)), v - (1 << self.length), v)
+        return v
+
+    def decode(self, data: np.ndarray) -> np.ndarray:
+        """Physical values, float64: raw * scale + offset."""
+        return self.to_physical(self.raw(data))
+
+    def to_physical(self, raw: np.ndarray) -> np.ndarray:
+        return raw.astype(np.float64) * self.scale + self.offset
+
+    def to_raw(self, physical: np.ndarray | float) -> np.ndarray:
+        """Physical -> raw (rounded, clipped to the DBC range and to what the bits can hold)."""
+        p = np.asarray(physical, np.float64)
+        if self.minimum is not None or self.maximum is not None:
+            lo = -np.inf if self.minimum is None else self.minimum
+            hi = np.inf if self.maximum is None else self.maximum
+            p = np.clip(p, min(lo, hi), max(lo, hi))
+        r = np.rint((p - self.offset) / self.scale)
+        return np.clip(r, self.raw_min, self.raw_max).astype(np.int64)
+
+
+def _word(data: np.ndarray, big_endian: bool) -> np.ndarray:
+    d = np.ascontiguousarray(data, dtype=np.uint8)
+    if d.ndim != 2 or d.shape[1] != 8:
+        raise ValueError(f"payloads must be uint8 [n, 8], not {d.shape}")
+    return d.view(">u8" if big_endian else "<u8")[:, 0].astype(np.uint64)
+
+
+@dataclass(frozen=True)
+class MessageLayout:
+    """The integer signals of one message, for vectorized decoding and packing."""
+
+    name: str
+    frame_id: int  # as in the DBC (cantools): the id without CAN_EFF_FLAG
+    length: int  # DLC from the DBC
+    fields: dict[str, BitField]
+    extended: bool = False  # a 29-bit message (cantools is_extended_frame)
+
+    @staticmethod
+    def from_message(msg) -> MessageLayout:
+        """From a cantools ``Message``. Float and multiplexed signals are left out."""
+        fields = {}
+        for sig in msg.signals:
+            if getattr(sig, "is_float", False) or getattr(sig, "multiplexer_ids", None):
+                continue
+            fields[sig.name] = BitField.from_signal(sig)
+        extended = bool(getattr(msg, "is_extended_frame", False))
+        return MessageLayout(msg.name, int(msg.frame_id), int(msg.length), fields, extended)
+
+    def __getitem__(self, name: str) -> BitField:
+        return self.fields[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.fields
+
+    @property
+    def can_id(self) -> int:
+        """The message's id as a FrameBatch can_id (CAN_EFF_FLAG set when extended)."""
+        return frame_key(self.frame_id, self.extended)
+
+    @property
+    def min_dlc(self) -> int:
+        """Bytes a frame must carry so that every signal is complete."""
+        return max((f.n_bytes for f in self.fields.values()), default=0)
+
+    def raw(self, data: np.ndarray, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        names = list(self.fields) if names is None else list(names)
+        words: dict[bool, np.ndarray] = {}
+        out = {}
+        for n in names:
+            f = self.fields[n]
+            if f.big_endian not in words:
+                words[f.big_endian] = _word(data, f.big_endian)
+            out[n] = f.raw_from_word(words[f.big_endian])
+        return out
+
+    def decode(self, data: np.ndarray, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Physical values (float64) of the named signals (all by default)."""
+        return {n: self.fields[n].to_physical(r) for n, r in self.raw(data, names).items()}
+
+    def pack_raw(self, raw: Mapping[str, np.ndarray | int], n: int | None = None) -> np.ndarray:
+        """Packs raw integer values (arrays of n, or scalars) into uint8 [n, 8] payloads.
+
+        Signals not named are 0. Values are masked to the signal's width (two's complement
+        for negative values of signed signals).
+        """
+        if n is None:
+            sizes = [np.size(v) for v in raw.values() if np.ndim(v) > 0]
+            n = sizes[0] if sizes else 1
+        words = {True: np.zeros(n, np.uint64), False: np.zeros(n, np.uint64)}
+        for name, value in raw.items():
+            f = self.fields[name]
+            v = np.broadcast_to(np.asarray(value, np.int64), (n,))
+            u = v.astype(np.uint64) & f.mask  # astype wraps negatives: two's complement
+            words[f.big_endian] |= u << np.uint64(f.lsb)
+        be = words[True].astype(">u8").view(np.uint8).reshape(n, 8)
+        le = words[False].astype("<u8").view(np.uint8).reshape(n, 8)
+        return be | le
+
+    def pack(self, physical: Mapping[str, np.ndarray | float], n: int | None = None) -> np.ndarray:
+        """Packs physical values (scaled, rounded, clipped to the DBC range) into [n, 8]."""
+        return self.pack_raw({k: self.fields[k].to_raw(v) for k, v in physical.items()}, n)

@@ -1,0 +1,172 @@
+"""The offline source: a trip's files fed through the pipeline in the order a live bus
+would have delivered them (radar frames and GPS fixes interleaved by receive time)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.car.gps.fixes import Fixes
+from agent.car.io.canlog import read_can_log
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.pipeline import Pipeline
+from agent.car.trip import TripFiles
+from agent.model.errors import InputError, SkipCounter
+from agent.model.stallmap import load_stall_map
+from agent.model.vehicle import VehicleConfig, load_vehicle
+
+# Fixes are pushed this far ahead of the radar frames: a detection needs the fix after it
+# to be interpolated, and in a live stream that fix arrives within ~0.1 s.
+GPS_LEAD_S = 1.0
+
+
+@dataclass
+class ReplayResult:
+    messages: list[dict]
+    skips: SkipCounter
+    frames: int
+    detections: int
+    projected: int
+    fixes: int
+    duration_s: float  # the trip's span on the GPS clock
+    pipeline: Pipeline = field(repr=False)
+
+
+def replay_trip(
+    trip: TripFiles,
+    emit: Callable[[dict], None] | None = None,
+    vehicle: VehicleConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+    keep_results: bool = False,
+    seq_start: int = 1,
+    detect_params=None,
+    fast_can: bool = True,
+    seq_source: Callable[[], int] | None = None,
+) -> ReplayResult:
+    """``seq_source``: where each message's seq comes from (a durable
+    agent.model.state.SeqCounter for signed replays); by default seq counts from ``seq_start``."""
+    skips = SkipCounter()
+    vehicle = vehicle or load_vehicle(trip.vehicle)
+    stall_map = load_stall_map(trip.map, skips) if trip.map is not None else None
+    fixes = read_nmea_log(trip.gps, skips)
+    pipe = Pipeline(
+        vehicle,
+        stall_map,
+        detect_params=detect_params,
+        emit=emit,
+        keep_results=keep_results,
+        seq_start=seq_start,
+        seq_source=seq_source,
+    )
+    key = fixes_time_key(fixes) if len(fixes) else None
+    if key is not None and np.any(np.diff(key) < 0):
+        order = np.argsort(key, kind="stable")
+        fixes, key = fixes.take(order), key[order]
+    pushed = 0
+    messages: list[dict] = []
+    seen_ids: set[int] = set()
+
+    def push_fixes_until(t: float) -> None:
+        nonlocal pushed
+        if key is None:
+            return
+        end = int(np.searchsorted(key, t, side="right"))
+        if end > pushed:
+            messages.extend(pipe.push_fixes(fixes.take(slice(pushed, end))))
+            pushed = end
+
+    frames = 0
+    radar_ids = set(pipe.front.profile.can_ids())
+    radar_frames = 0
+    for batch in read_can_log(trip.radar, skips, fast=fast_can):
+        if radar_frames == 0:
+            radar_frames = int(np.isin(batch.can_id, list(radar_ids)).sum())
+            if radar_frames == 0:
+                seen_ids.update(np.unique(batch.can_id).tolist())
+        # Within a big batch the frames are pushed in slices of about a second, so that
+        # the pipeline sees the same interleaving as a live bus.
+        edges = np.searchsorted(batch.t, np.arange(batch.t[0], batch.t[-1] + 1.0, 1.0))
+        edges = np.unique(np.concatenate([edges, [len(batch)]]))
+        start = 0
+        for end in edges:
+            if end <= start:
+                continue
+            part = batch.take(slice(start, int(end)))
+            push_fixes_until(float(part.t[-1]) + GPS_LEAD_S)
+            messages.extend(pipe.push_frames(part))
+            start = int(end)
+        frames += len(batch)
+        if progress is not None:
+            progress(frames)
+    if frames == 0:
+        raise no_frames_error(trip.radar, skips)
+    if radar_frames == 0:
+        raise not_radar_error(trip.radar, frames, seen_ids, vehicle, pipe.front.profile)
+    push_fixes_until(np.inf)
+    messages.extend(pipe.close())
+    front = pipe.front
+    skips.merge(front.stats.skips)
+    duration = float(fixes.t_utc[-1] - fixes.t_utc[0]) if len(fixes) > 1 else 0.0
+    return ReplayResult(
+        messages=messages,
+        skips=skips,
+        frames=front.stats.frames,
+        detections=front.stats.detections,
+        projected=front.stats.projected,
+        fixes=front.stats.fixes,
+        duration_s=duration,
+        pipeline=pipe,
+    )
+
+
+def fixes_time_key(fixes: Fixes) -> np.ndarray:
+    """Receive-time order of fixes (host time, else the fix's UTC time)."""
+    return np.where(np.isnan(fixes.t_host), fixes.t_utc, fixes.t_host)
+
+
+def no_frames_error(path, skips: SkipCounter) -> InputError:
+    """A radar log with no frame in it: empty, or every line damaged. Fatal, since nothing
+    the trip could say would be true (a trip with no detections reports no stall)."""
+    from agent.car.io.canlog import R_DAMAGED, R_EMPTY, R_ERROR, R_FD, R_REMOTE, R_UNREADABLE
+
+    mine = SkipCounter()  # the radar log's own skips, not the map's or the NMEA log's
+    for reason in (R_DAMAGED, R_ERROR, R_REMOTE, R_FD, R_UNREADABLE):
+        if skips.counts.get(reason):
+            mine.skip(reason, n=skips.counts[reason])
+            mine.examples[reason] = list(skips.examples.get(reason, []))
+    if skips.counts.get(R_EMPTY) or not mine.total():
+        return InputError(path, "the radar log is empty: no CAN frame to replay")
+    line = None
+    for ex in skips.examples.get(R_DAMAGED, []):
+        head = ex.split(" ", 1)[0]
+        if head.rpartition(":")[2].isdigit():
+            line = int(head.rpartition(":")[2])
+            break
+    return InputError(
+        path,
+        f"no CAN frame could be read ({mine.summary()}); a candump -L line looks like "
+        "'(1700000000.123456) can0 60A#0C00220100000000'",
+        line=line,
+    )
+
+
+def not_radar_error(path, frames: int, seen_ids: set[int], vehicle, profile) -> InputError:
+    """Frames, but none with an id of the vehicle file's radar: the wrong log, or the wrong
+    profile or sensor ids in the vehicle file."""
+    from agent.car.can_frames import CAN_EFF_FLAG
+
+    def fmt(i: int) -> str:
+        return f"{i & ~CAN_EFF_FLAG:08X}" if i & CAN_EFF_FLAG else f"{i:03X}"
+
+    want = sorted(profile.can_ids())
+    shown = ", ".join(fmt(i) for i in sorted(seen_ids)[:8]) + (", ..." if len(seen_ids) > 8 else "")
+    sensors = ", ".join(str(s.id) for s in vehicle.sensors)
+    return InputError(
+        path,
+        f"none of its {frames} CAN frames has an id of the vehicle file's radar (profile "
+        f"'{vehicle.radar.name}', sensors {sensors}: ids {fmt(want[0])}..{fmt(want[-1])}); "
+        f"the log has {shown}. Is it the radar bus, and does the vehicle file name the "
+        "right profile and sensor ids?",
+    )

@@ -1,0 +1,1 @@
+"""The lab: simulator, study, benchmarks, pictures, evaluation, harness, fuzzing."""
