@@ -3,8 +3,8 @@ them as a msgpack stream or JSON Lines."""
 
 from __future__ import annotations
 
-import io
 import json
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -12,7 +12,8 @@ from typing import BinaryIO
 import msgpack
 import numpy as np
 
-from agent.errors import InputError
+from agent.bounds import check_tree, frame_records, starts_map, unpack_record
+from agent.errors import InputError, SkipCounter
 from agent.geo.projection import UtmProjection
 from agent.points import Segment
 
@@ -96,36 +97,69 @@ class MessageWriter:
         self.count += 1
 
 
-def iter_messages(data: bytes, where: str = "<messages>") -> Iterator[dict]:
-    """Reads a msgpack stream or JSON Lines, telling them apart by the first byte."""
+R_DAMAGED = "messages: damaged record"
+R_TORN = "messages: torn tail"
+
+
+def iter_messages(
+    data: bytes, where: str = "<messages>", skips: SkipCounter | None = None
+) -> Iterator[dict]:
+    """Reads a msgpack stream or JSON Lines, telling them apart by the first byte.
+
+    Every record is decoded with ``agent.bounds``' limits (size, depth, string keys,
+    finite numbers). A damaged record (one that is not such a map, or a line that is not
+    such a JSON object) is counted in ``skips`` and left out, and so is a torn tail (bytes
+    that do not frame as msgpack); without ``skips`` either is an InputError naming the
+    file. Whether a map is an occupancy message is the reader's to check
+    (``validate_message``)."""
     head = data.lstrip()[:1]
     if not head:
         return
     if head == b"{":
-        for i, line in enumerate(data.decode("utf-8", "replace").splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                msg = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise InputError(where, f"not JSON: {e.msg}", line=i) from None
-            if not isinstance(msg, dict):
-                raise InputError(where, "a message must be a JSON object", line=i)
-            yield msg
+        yield from _iter_jsonl(data, where, skips)
         return
-    unpacker = msgpack.Unpacker(io.BytesIO(data), raw=False, strict_map_key=False)
     n = 0
-    try:
-        for msg in unpacker:
-            n += 1
-            if not isinstance(msg, dict):
-                raise InputError(where, f"message {n} is not a map")
-            yield msg
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as e:
-        raise InputError(where, f"broken msgpack after message {n}: {e}") from None
+    good = 0  # where the usable part ends
+    for start, end in frame_records(data)[0]:
+        if not starts_map(data, start):
+            break  # not a record of ours (the zeros a power loss leaves): a torn tail
+        n += 1
+        good = end
+        msg, why = unpack_record(data[start:end])
+        if why is not None:
+            if skips is None:
+                raise InputError(where, f"message {n} (byte {start}) is damaged: {why}")
+            skips.skip(R_DAMAGED, f"{where}: record {n} at byte {start} ({why})")
+            continue
+        yield msg
+    if good < len(data):
+        if skips is None:
+            raise InputError(where, f"broken msgpack after message {n} (byte {good})")
+        skips.skip(R_TORN, f"{where}: byte {good} ({len(data) - good} bytes)")
 
 
-def read_messages(path: str | Path) -> list[dict]:
+def _iter_jsonl(data: bytes, where: str, skips: SkipCounter | None) -> Iterator[dict]:
+    for i, line in enumerate(data.decode("utf-8", "replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            msg = json.loads(line)
+            why = check_tree(msg, wire=True)
+        except json.JSONDecodeError as e:
+            why = f"not JSON: {e.msg}"
+        except (RecursionError, ValueError) as e:  # too deep; an integer of 4300+ digits
+            why = f"not usable: {type(e).__name__}"
+        if why is None and not isinstance(msg, dict):
+            why = "a message must be a JSON object"
+        if why is not None:
+            if skips is None:
+                raise InputError(where, why, line=i)
+            skips.skip(R_DAMAGED, f"{where}:{i} ({why})")
+            continue
+        yield msg
+
+
+def read_messages(path: str | Path, skips: SkipCounter | None = None) -> list[dict]:
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -133,4 +167,66 @@ def read_messages(path: str | Path) -> list[dict]:
         raise InputError(path, "no such file") from None
     except OSError as e:
         raise InputError(path, f"cannot read: {e.strerror}") from None
-    return list(iter_messages(data, str(path)))
+    return list(iter_messages(data, str(path), skips))
+
+
+# ------------------------------------------------------------------------- validation
+
+MAX_ID_LEN = 64
+MAX_STALLS = 10000  # a city block's worth; the fusion ingest refuses more
+MAX_SEGMENT_S = 86400.0
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_id(v) -> bool:
+    return isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN and v.isprintable() and v.strip() == v
+
+
+def validate_message(msg) -> str | None:
+    """None for a well-formed occupancy message (interfaces.md section 6), else why not (a
+    counter reason). What every reader of messages from outside checks before use: the
+    fusion ingest, the car's own map rebuilt from its spool, the evaluation."""
+    if not isinstance(msg, dict):
+        return "not a map"
+    if msg.get("schema") != SCHEMA:
+        return "wrong or missing schema"
+    if not _is_id(msg.get("vehicle_id")):
+        return "bad vehicle_id"
+    seq = msg.get("seq")
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 2**63:
+        return "bad seq"
+    seg = msg.get("segment")
+    if not isinstance(seg, dict):
+        return "no segment"
+    t0, t1 = seg.get("t_start"), seg.get("t_end")
+    if not (_is_num(t0) and _is_num(t1)) or t0 <= 0:
+        return "bad segment times"
+    if not 0.0 <= t1 - t0 <= MAX_SEGMENT_S:
+        return "bad segment times"
+    stalls = msg.get("stalls")
+    if not isinstance(stalls, list) or len(stalls) > MAX_STALLS:
+        return "bad stalls"
+    seen = set()
+    for s in stalls:
+        if not isinstance(s, dict) or not _is_id(s.get("id")):
+            return "bad stall"
+        if not isinstance(s.get("occupied"), bool):
+            return "bad stall"
+        p = s.get("p_occupied")
+        if p is not None and not (_is_num(p) and 0.0 <= p <= 1.0):
+            return "bad stall"
+        if s["id"] in seen:
+            return "duplicate stall"
+        seen.add(s["id"])
+    for key in ("gaps", "clusters"):
+        if key in msg and not isinstance(msg[key], list):
+            return f"bad {key}"
+    # NaN anywhere (an unchecked field too) is malformed: a reader that trusts one number
+    # of a message would trust the others.
+    why = check_tree(msg, wire=True)
+    if why is not None:
+        return why
+    return None

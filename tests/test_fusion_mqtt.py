@@ -170,3 +170,53 @@ def test_mqtt_ingest_rejects_and_crash_recovery(tmp_path, broker):
         assert st["accepted"] == 30 and st["reports_stored"] == 30
     finally:
         assert stop(proc) == 0
+
+
+def test_poison_payloads_are_quarantined_acknowledged_and_not_redelivered(tmp_path, broker):
+    """issue 16: a payload nested 500 deep (with a known vehicle id and an hmac of zeros)
+    and one whose map key is a map used to raise in the service; unacknowledged, the
+    broker would hand them back at every start. Now: counted, quarantined, acknowledged
+    with their batch, and the valid messages around them are kept."""
+    import sqlite3
+
+    import msgpack
+
+    from agent.fusion.mqtt import MqttSink
+
+    key = add_key(tmp_path / "keys.toml", "probe-07")
+    (tmp_path / "cal.toml").write_text(CALIBRATION)
+    now = time.time()
+    deep: list = []
+    for _ in range(500):
+        deep = [deep]
+    poison = dict(make_msg("probe-07", 99, now - 1), gaps=deep, hmac="0" * 64)
+    proc, info = start_service(tmp_path, broker)
+    try:
+        with MqttSink(broker, area="nc-27") as sink:
+            for seq in range(1, 11):
+                sink.write(sign(make_msg("probe-07", seq, now - 100 + seq), key))
+            sink.send_bytes(msgpack.packb(poison), "probe-07")
+            sink.send_bytes(bytes.fromhex("8181a1610102"), "probe-07")
+            for seq in range(11, 21):
+                sink.write(sign(make_msg("probe-07", seq, now - 100 + seq), key))
+            sink.flush()
+            st = wait_for(info, lambda s: s["accepted"] + s["malformed"] >= 22)
+        assert proc.poll() is None
+        assert (st["accepted"], st["malformed"]) == (20, 2), st
+    finally:
+        assert stop(proc) == 0
+    proc, info = start_service(tmp_path, broker)  # the same session: nothing redelivered
+    try:
+        # A redelivery would come before anything published after the reconnect.
+        with MqttSink(broker, area="nc-27") as sink:
+            sink.write(sign(make_msg("probe-07", 21, now - 50), key))
+            sink.flush()
+        st = wait_for(info, lambda s: s["accepted"] >= 21)
+        assert (st["accepted"], st["malformed"]) == (21, 2), st
+    finally:
+        assert stop(proc) == 0
+    conn = sqlite3.connect(tmp_path / "fusion.sqlite")
+    rows = conn.execute("SELECT source, body FROM quarantine ORDER BY id").fetchall()
+    conn.close()
+    assert [r[0] for r in rows] == ["mqtt", "mqtt"]
+    assert rows[1][1] == bytes.fromhex("8181a1610102")

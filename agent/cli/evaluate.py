@@ -50,7 +50,6 @@ def run(args: argparse.Namespace) -> int:
     from agent.evaluate import evaluate_messages, format_table, to_json
     from agent.io.stallmap import load_stall_map
     from agent.io.truth import load_truth
-    from agent.messages import read_messages
     from agent.replay import replay_trip
     from agent.trip import find_trip
 
@@ -66,7 +65,10 @@ def run(args: argparse.Namespace) -> int:
         if files.map is not None:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
-        messages = read_messages(args.messages) if args.messages else replay_trip(files).messages
+        if args.messages:
+            messages = _read_valid_messages(args.messages)
+        else:
+            messages = replay_trip(files).messages
         passed = None
         if truth.passed is None and files.map is not None:
             passed = trip_passed_stalls(files)
@@ -79,3 +81,22 @@ def run(args: argparse.Namespace) -> int:
         json.dump(out, sys.stdout, indent=1)
         print()
     return 0
+
+
+def _read_valid_messages(path: str) -> list[dict]:
+    """The occupancy messages of a file; damaged records and maps that are not messages
+    are skipped and counted on stderr (one line), as a replay's damaged lines are."""
+    from agent.errors import SkipCounter
+    from agent.messages import read_messages, validate_message
+
+    skips = SkipCounter()
+    out = []
+    for i, msg in enumerate(read_messages(path, skips), 1):
+        why = validate_message(msg)
+        if why is None:
+            out.append(msg)
+        else:
+            skips.skip("messages: not an occupancy message", f"{path}: message {i} ({why})")
+    if skips.total():
+        print(f"parkagent evaluate: {path}: skipped {skips.summary()}", file=sys.stderr)
+    return out

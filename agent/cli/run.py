@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import queue
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from agent.errors import InputError
+from agent.errors import InputError, SkipCounter
 
 if TYPE_CHECKING:
     from agent.sinks.ownmap import OwnMapSink
@@ -138,16 +139,21 @@ def message_signer(key_file: Path, vehicle_id: str) -> Callable[[dict], dict]:
     return lambda msg: sign(msg, key)
 
 
-def own_map_sink(cfg, state_dir: Path, spool_dir: Path, calibration, stall_map) -> OwnMapSink:
+def own_map_sink(
+    cfg, state_dir: Path, spool_dir: Path, calibration, stall_map, skips: SkipCounter
+) -> OwnMapSink:
     """The car's own map of its passes, rebuilt from the spool (every message it emitted)
-    so that a restart continues it rather than starting from the prior."""
+    so that a restart continues it rather than starting from the prior. Damaged spool
+    records are counted in ``skips`` and left out."""
     from agent.sinks.ownmap import OwnMapSink
     from agent.sinks.spool import read_spool
 
     path = Path(cfg.own_map)
     sink = OwnMapSink(path if path.is_absolute() else state_dir / path, calibration, stall_map)
     if spool_dir.is_dir():
-        sink.restore(sorted(read_spool(spool_dir), key=lambda m: m.get("seq", 0)))
+        msgs = read_spool(spool_dir, skips)
+        sink.restore(sorted(msgs, key=lambda m: m["seq"] if type(m.get("seq")) is int else 0))
+        skips.merge(sink.skips)
     return sink
 
 
@@ -177,7 +183,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "--status-interval must be positive")
 
     from agent.daemon import INBOX_BATCHES, Daemon, DaemonParts
-    from agent.errors import SkipCounter
     from agent.interfaces.socketcan import CanReader
     from agent.io.stallmap import load_stall_map
     from agent.pipeline import FrontEnd, SegmentProcessor
@@ -212,10 +217,18 @@ def run(args: argparse.Namespace) -> int:
     try:
         spool_dir = Path(cfg.sinks.get("spool_dir", "spool"))
         spool_dir = spool_dir if spool_dir.is_absolute() else state_dir / spool_dir
+        start_skips = SkipCounter()
         if calibration is not None:
-            own = own_map_sink(cfg, state_dir, spool_dir, calibration, stall_map)
+            own = own_map_sink(cfg, state_dir, spool_dir, calibration, stall_map, start_skips)
             sinks.sinks.append(("own_map", own))
-        floor = (last_spooled_seq(spool_dir) or 0) + 1 if spool_dir.is_dir() else 1
+        floor = 1
+        if spool_dir.is_dir():
+            # What the own map's rebuild has counted already is not counted twice.
+            seen = None if calibration is not None else start_skips
+            floor = (last_spooled_seq(spool_dir, seen) or 0) + 1
+        if start_skips.total():
+            print(f"parkagent: spool: {start_skips.summary()}", file=sys.stderr, flush=True)
+            front.stats.skips.merge(start_skips)
         seq = SeqCounter(state_dir, vehicle.vehicle_id, floor=floor)
         processor = SegmentProcessor(vehicle, stall_map, seq_source=seq.next)
         inbox: queue.Queue = queue.Queue(maxsize=INBOX_BATCHES)

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import msgpack
 
+from agent.bounds import MAX_DEPTH
 from agent.errors import InputError
 from agent.io.atomic import write_atomic
 
@@ -49,29 +50,42 @@ class CanonicalError(ValueError):
     """A value that has no canonical form (a non-string map key, an unknown type)."""
 
 
-def _canon(v):
-    if isinstance(v, dict):
-        out = {}
-        for k in v:
-            if not isinstance(k, str):
-                raise CanonicalError(f"map key {k!r} is not a string")
-        for k in sorted(v, key=lambda s: s.encode("utf-8")):
-            out[k] = _canon(v[k])
-        return out
-    if isinstance(v, list | tuple):
-        return [_canon(x) for x in v]
-    if v is None or isinstance(v, bool | int | float | str | bytes):
-        return v
-    raise CanonicalError(f"no canonical msgpack for a {type(v).__name__}")
-
-
 def canonical_bytes(msg: dict) -> bytes:
-    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``."""
+    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``.
+
+    Written with an explicit stack, not by recursion, and refused beyond
+    ``bounds.MAX_DEPTH`` levels: whatever a sender nests, checking its HMAC costs time
+    linear in its size and never a RecursionError."""
     body = {k: v for k, v in msg.items() if k != FIELD}
+    packer = msgpack.Packer(use_bin_type=True, autoreset=False)
+    stack: list[tuple[object, int]] = [(body, 0)]
     try:
-        return msgpack.packb(_canon(body), use_bin_type=True)
-    except (OverflowError, ValueError) as e:  # an int beyond 64 bits
+        while stack:
+            v, depth = stack.pop()
+            if isinstance(v, dict):
+                if depth >= MAX_DEPTH:
+                    raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
+                for k in v:
+                    if not isinstance(k, str):
+                        raise CanonicalError(f"map key {k!r:.40} is not a string")
+                packer.pack_map_header(len(v))
+                for k in sorted(v, key=lambda s: s.encode("utf-8"), reverse=True):
+                    stack.append((v[k], depth + 1))
+                    stack.append((k, depth + 1))  # popped first: the key, then its value
+            elif isinstance(v, list | tuple):
+                if depth >= MAX_DEPTH:
+                    raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
+                packer.pack_array_header(len(v))
+                stack.extend((x, depth + 1) for x in reversed(v))
+            elif v is None or isinstance(v, bool | int | float | str | bytes):
+                packer.pack(v)
+            else:
+                raise CanonicalError(f"no canonical msgpack for a {type(v).__name__}")
+    except CanonicalError:
+        raise
+    except (OverflowError, ValueError) as e:  # an int beyond 64 bits, a lone surrogate
         raise CanonicalError(str(e)) from None
+    return packer.bytes()
 
 
 def signature(msg: dict, key: bytes) -> str:

@@ -370,6 +370,12 @@ class BeliefMap:
     def __len__(self) -> int:
         return len(self.beliefs)
 
+    def clear(self) -> None:
+        """Forgets everything (before the state is put back from storage)."""
+        for d in (self.beliefs, self.history, self.likelihoods, self.keys, self.messages):
+            d.clear()
+        self.revisions.clear()
+
     def belief(self, stall_id: str) -> Belief:
         b = self.beliefs.get(stall_id)
         return b if b is not None else prior_belief(self.model_for(stall_id))

@@ -26,6 +26,7 @@ import contextlib
 import math
 import os
 import socket
+import sqlite3
 import stat
 import time
 from collections import Counter
@@ -34,82 +35,38 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-import msgpack
-
+from agent.bounds import MAX_RECORD_BYTES, frame_records, starts_map, unpack_record
 from agent.errors import InputError
 from agent.fusion import auth
 from agent.fusion.belief import BeliefMap
 from agent.fusion.store import FusionStore
-from agent.messages import SCHEMA
+from agent.messages import validate_message
 
 MAX_DATAGRAM = 65536
-MAX_ID_LEN = 64
-MAX_STALLS = 10000
-MAX_SEGMENT_S = 86400.0
 KINDS = ("accepted", "malformed", "unknown_vehicle", "forged", "replayed")
+# Sources whose records are durable (a file, a broker's queue): a record that cannot be
+# processed is kept in the quarantine table, or it would come back at every start.
+DURABLE_SOURCES = frozenset(("spool", "mqtt"))
+# A spool file is read this much at a time: a record is at most bounds.MAX_RECORD_BYTES.
+READ_WINDOW_BYTES = 4 * MAX_RECORD_BYTES
+QUARANTINE_BYTES = 65536  # what is kept of a damaged spool file's rest
 
 
 # ---------------------------------------------------------------------- validation
 
 
-def _is_num(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _is_id(v) -> bool:
-    return isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN and v.isprintable() and v.strip() == v
-
-
 def validate(msg) -> str | None:
-    """None for a well-formed occupancy message, else why not (a counter reason)."""
-    if not isinstance(msg, dict):
-        return "not a map"
-    if msg.get("schema") != SCHEMA:
-        return "wrong or missing schema"
-    if not _is_id(msg.get("vehicle_id")):
-        return "bad vehicle_id"
-    seq = msg.get("seq")
-    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 2**63:
-        return "bad seq"
-    seg = msg.get("segment")
-    if not isinstance(seg, dict):
-        return "no segment"
-    t0, t1 = seg.get("t_start"), seg.get("t_end")
-    if not (_is_num(t0) and _is_num(t1)) or t0 <= 0:
-        return "bad segment times"
-    if not 0.0 <= t1 - t0 <= MAX_SEGMENT_S:
-        return "bad segment times"
-    stalls = msg.get("stalls")
-    if not isinstance(stalls, list) or len(stalls) > MAX_STALLS:
-        return "bad stalls"
-    seen = set()
-    for s in stalls:
-        if not isinstance(s, dict) or not _is_id(s.get("id")):
-            return "bad stall"
-        if not isinstance(s.get("occupied"), bool):
-            return "bad stall"
-        p = s.get("p_occupied")
-        if p is not None and not (_is_num(p) and 0.0 <= p <= 1.0):
-            return "bad stall"
-        if s["id"] in seen:
-            return "duplicate stall"
-        seen.add(s["id"])
-    for key in ("gaps", "clusters"):
-        if key in msg and not isinstance(msg[key], list):
-            return f"bad {key}"
-    return None
+    """None for a well-formed occupancy message, else why not (``agent.messages``)."""
+    return validate_message(msg)
 
 
 def decode_datagram(data: bytes) -> tuple[object, str | None]:
-    """(the one msgpack object of a datagram, None) or (None, why it is not one)."""
+    """(the one msgpack object of a datagram, None) or (None, why it is not one): decoded
+    with ``agent.bounds``' size, depth and type limits, so nothing after it recurses or
+    allocates beyond the datagram's own size."""
     if not data:
         return None, "empty datagram"
-    try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=False), None
-    except msgpack.ExtraData:
-        return None, "trailing bytes after the message"
-    except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
-        return None, "not msgpack"
+    return unpack_record(data)
 
 
 # ------------------------------------------------------------------------ ingestor
@@ -151,6 +108,8 @@ class Ingestor:
         self.clock = clock
         self.max_future_s = max_future_s
         self.session: Counter[str] = Counter()  # this process's verdicts (committed or not)
+        self.failures = 0  # messages whose processing raised (isolated, quarantined)
+        self.last_failure: str | None = None
 
     def restore(self) -> int:
         """Loads the beliefs and their recent history from the database (after a start)."""
@@ -192,27 +151,57 @@ class Ingestor:
         self._count(kind, reason)
         return Verdict(kind, reason, vid, seq)
 
+    def quarantine(self, source: str, reason: str, data: bytes) -> None:
+        """Keeps a record that could not be processed (counted as "quarantined")."""
+        self.store.quarantine(self.clock(), source, reason, data)
+        self.store.bump("quarantined")
+
+    def rebuild(self) -> None:
+        """The in-memory beliefs again from what the database holds (after a rollback):
+        they must never hold what the database does not."""
+        self.beliefs.clear()
+        self.restore()
+
     def _replay_reason(self, msg: dict) -> str:
         """A copy of the stored report (the same report over the air and from the spool,
         or a captured message sent again) or, worse, the seq used again for other content
         (a vehicle whose seq counter went back, or a leaked key)."""
         body = self.store.report_body(msg["vehicle_id"], msg["seq"])
-        try:
-            same = body is not None and msgpack.unpackb(body, raw=False) == msg
-        except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
-            same = False
+        stored = unpack_record(body)[0] if body is not None else None
+        same = stored is not None and stored == msg
         return "copy of a stored report" if same else "seq reused for other content"
 
-    def submit(self, data: bytes, source: str, msg=None, decode_error: str | None = None):
-        """One message: its bytes as received and, if the caller decoded it already (a
-        spool record), the decoded object."""
-        if msg is None and decode_error is None:
-            msg, decode_error = decode_datagram(data)
-        if decode_error is not None:
-            return self.reject("malformed", decode_error)
-        reason = validate(msg)
-        if reason is not None:
+    def submit(self, data: bytes, source: str, decode_error: str | None = None) -> Verdict:
+        """One message: its bytes as received (``decode_error``: the source could not even
+        frame them). Whatever the bytes, this returns a verdict: a message whose processing
+        fails (a bug of ours, or input nothing above foresaw) is rolled back alone, counted
+        as malformed and quarantined; the other messages of the batch stay. A storage
+        error (sqlite3.Error: a full disk) is the batch's, and is raised."""
+        self.store.savepoint()
+        try:
+            verdict = self._submit(data, source, decode_error)
+        except sqlite3.Error:
+            raise
+        except Exception as e:  # noqa: BLE001 - isolate whatever one message does
+            self.store.rollback_savepoint()
+            self.failures += 1
+            self.last_failure = f"{type(e).__name__}: {e}"[:200]
+            self.rebuild()  # the beliefs may have been half updated
+            reason = f"unprocessable ({type(e).__name__})"
+            self.quarantine(source, reason, data)
             return self.reject("malformed", reason)
+        self.store.release_savepoint()
+        return verdict
+
+    def _submit(self, data: bytes, source: str, decode_error: str | None) -> Verdict:
+        if decode_error is None:
+            msg, decode_error = decode_datagram(data)
+        if decode_error is None:
+            decode_error = validate(msg)
+        if decode_error is not None:
+            if source in DURABLE_SOURCES:
+                self.quarantine(source, decode_error, data)
+            return self.reject("malformed", decode_error)
         vid, seq = msg["vehicle_id"], msg["seq"]
         seg = msg["segment"]
         t_end = float(seg["t_end"])
@@ -374,8 +363,11 @@ class SpoolReader:
     ``settle_s`` the tail is torn for good (a crash on the vehicle) and counted once as
     malformed. A record that is not a map, or bytes that are not msgpack, end the file's
     usable part (the spool writer starts a new file after a failed write): counted once as
-    malformed. A file replaced by another of the same name (new inode) or truncated is
-    read again from the start; its records then count as replays.
+    malformed, and the first 64 KiB of it quarantined. A map record that cannot be
+    processed (nesting, key types or sizes beyond ``agent.bounds``' limits, an invalid
+    message) is malformed and quarantined on its own, and the next record read. A file
+    replaced by another of the same name (new inode) or truncated is read again from the
+    start; its records then count as replays.
     """
 
     def __init__(self, directories: list[Path], settle_s: float = 60.0, batch: int = 500):
@@ -383,6 +375,48 @@ class SpoolReader:
         self.settle_s = settle_s
         self.batch = batch
         self.files_seen = 0
+
+    def _read_file(
+        self, ingestor: Ingestor, path: Path, offset: int, done: int
+    ) -> tuple[int, bool, int]:
+        """Submits the file's whole records from ``offset`` (a window of the file at a
+        time: memory is bounded whatever the file's size) until the batch is full.
+        Returns (bytes consumed after offset, torn for good, records done)."""
+        pos = 0
+        try:
+            f = open(path, "rb")  # noqa: SIM115 - closed below
+        except OSError:
+            return 0, False, done
+        with f:
+            while done < self.batch:
+                try:
+                    f.seek(offset + pos)
+                    data = f.read(READ_WINDOW_BYTES)
+                except OSError:
+                    return pos, False, done
+                if not data:
+                    return pos, False, done
+                spans, broken = frame_records(data, self.batch - done)
+                used = 0
+                for start, end in spans:
+                    if not starts_map(data, start):
+                        broken = True  # not a record of ours: the zeros of a torn file
+                        break
+                    ingestor.submit(data[start:end], "spool")
+                    used = end
+                    done += 1
+                pos += used
+                too_big = not spans and len(data) == READ_WINDOW_BYTES
+                if broken or too_big:
+                    # The rest of the file does not frame: the spool writer starts a new
+                    # file after a failed write, so nothing good follows in this one.
+                    why = "spool: damaged record"
+                    ingestor.quarantine("spool", why, data[used : used + QUARANTINE_BYTES])
+                    ingestor.reject("malformed", why)
+                    return pos, True, done
+                if used == 0 or len(data) < READ_WINDOW_BYTES:
+                    return pos, False, done  # the end of what is written (so far)
+        return pos, False, done
 
     def files(self) -> list[Path]:
         out = []
@@ -419,36 +453,11 @@ class SpoolReader:
                         continue
             if st.st_size == offset:
                 continue
-            try:
-                with open(path, "rb") as f:
-                    f.seek(offset)
-                    data = f.read()
-            except OSError:
-                continue
-            unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
-            unpacker.feed(data)
-            pos = 0
-            while done < self.batch:
-                try:
-                    obj = unpacker.unpack()
-                except msgpack.OutOfData:
-                    break
-                except (ValueError, msgpack.FormatError, msgpack.StackError, TypeError):
-                    ingestor.reject("malformed", "spool: damaged record")
-                    torn = True
-                    break
-                end = unpacker.tell()
-                if not isinstance(obj, dict):
-                    ingestor.reject("malformed", "spool: damaged record")
-                    torn = True
-                    break
-                ingestor.submit(data[pos:end], "spool", msg=obj)
-                pos = end
-                done += 1
+            pos, torn, done = self._read_file(ingestor, path, offset, done)
             # An incomplete record at the end: the writer's next bytes, or torn for good
             # once the file has stopped changing.
-            stale = now - st.st_mtime > self.settle_s
-            if not torn and pos < len(data) and done < self.batch and stale:
+            tail = not torn and offset + pos < st.st_size and done < self.batch
+            if tail and now - st.st_mtime > self.settle_s:
                 ingestor.reject("malformed", "spool: torn tail")
                 torn = True
             store.set_spool_progress(key, st.st_dev, st.st_ino, offset + pos, st.st_size, torn)

@@ -194,6 +194,8 @@ class FusionService:
             "observations": counters.get("observations", 0),
             "stalls_not_in_map": counters.get("stalls not in map", 0),
             "storage_errors": self.storage_errors,
+            "quarantined": counters.get("quarantined", 0),
+            "unprocessable": self.ingestor.failures,
             "sources": {s.kind + ":" + s.address: s.received for s in self.sources},
             "spool_dirs": [str(d) for d in self.cfg.spool],
             "uptime_s": round(time.time() - self.started, 1),
@@ -225,14 +227,8 @@ class FusionService:
         except sqlite3.Error as e:
             self.storage_errors += 1
             self.log(f"storage error, batch not accepted: {e}")
-            self.beliefs.beliefs.clear()
-            self.beliefs.history.clear()
-            self.beliefs.likelihoods.clear()
-            self.beliefs.keys.clear()
-            self.beliefs.messages.clear()
-            self.beliefs.revisions.clear()
             with contextlib.suppress(sqlite3.Error):
-                self.ingestor.restore()
+                self.ingestor.rebuild()
             return 0
         self._last_commit_ok = True
         if n:
@@ -245,6 +241,12 @@ class FusionService:
             batch += [(src, d, trunc) for d, trunc in src.recv_batch(self.cfg.batch)]
         if not batch:
             return 0
+        return self.ingest_batch(batch, ready)
+
+    def ingest_batch(self, batch: list[tuple], ready: list | None = None) -> int:
+        """(source, bytes, truncated) received: checked, fused and committed as one
+        transaction; a message that fails is counted and isolated, the others stay."""
+        failures = self.ingestor.failures
 
         def work() -> int:
             for src, data, trunc in batch:
@@ -255,7 +257,12 @@ class FusionService:
             return len(batch)
 
         n = self._commit(work)
-        for src in ready:
+        if self.ingestor.failures > failures:
+            self.log(
+                f"{self.ingestor.failures - failures} message(s) could not be processed, "
+                f"quarantined (last: {self.ingestor.last_failure})"
+            )
+        for src in ready if ready is not None else {s for s, _, _ in batch}:
             # A broker's messages are acknowledged only once they are committed.
             if self._last_commit_ok and hasattr(src, "committed"):
                 src.committed()

@@ -14,6 +14,9 @@ Tables:
   model's likelihoods.)
 - ``beliefs``: each stall's current belief (the fused map).
 - ``counters``: accepted and rejected messages by kind and reason.
+- ``quarantine``: records from a durable source (a spool file, the broker) that could not
+  be processed, as received (the newest ``QUARANTINE_ROWS``), for someone to look at:
+  they are counted and passed, so that they never stop the service or come back.
 - ``spool_progress``: how far each spool file has been read, so that a restart goes on
   where it stopped instead of reading the files again.
 
@@ -40,6 +43,7 @@ from pathlib import Path
 from agent.errors import InputError
 
 SCHEMA_VERSION = "1"
+QUARANTINE_ROWS = 10000  # the newest kept; a flood of garbage cannot fill the disk
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS reports (
@@ -75,6 +79,13 @@ CREATE TABLE IF NOT EXISTS beliefs (
     last_seq INTEGER
 ) WITHOUT ROWID;
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, n INTEGER NOT NULL) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS quarantine (
+    id INTEGER PRIMARY KEY,
+    received_utc REAL NOT NULL,
+    source TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    body BLOB NOT NULL
+);
 CREATE TABLE IF NOT EXISTS spool_progress (
     path TEXT PRIMARY KEY,
     dev INTEGER NOT NULL,
@@ -153,6 +164,17 @@ class FusionStore:
             raise
         self.conn.execute("COMMIT")
 
+    # Savepoints: one message's writes, undone alone when its processing fails.
+    def savepoint(self) -> None:
+        self.conn.execute("SAVEPOINT message")
+
+    def release_savepoint(self) -> None:
+        self.conn.execute("RELEASE message")
+
+    def rollback_savepoint(self) -> None:
+        self.conn.execute("ROLLBACK TO message")
+        self.conn.execute("RELEASE message")
+
     # -- reports -------------------------------------------------------------------------
 
     def insert_report(
@@ -210,6 +232,16 @@ class FusionStore:
         """rows of (stall_id, p_occupied, t, observations, last_judged, last_vehicle,
         last_seq)."""
         self.conn.executemany("INSERT OR REPLACE INTO beliefs VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+
+    def quarantine(self, received_utc: float, source: str, reason: str, body: bytes) -> None:
+        cur = self.conn.execute(
+            "INSERT INTO quarantine (received_utc, source, reason, body) VALUES (?, ?, ?, ?)",
+            (received_utc, source, reason, bytes(body)),
+        )
+        if cur.lastrowid is not None and cur.lastrowid > QUARANTINE_ROWS:
+            self.conn.execute(
+                "DELETE FROM quarantine WHERE id <= ?", (cur.lastrowid - QUARANTINE_ROWS,)
+            )
 
     def bump(self, name: str, n: int = 1) -> None:
         self.conn.execute(

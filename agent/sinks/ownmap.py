@@ -15,9 +15,11 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+from agent.errors import SkipCounter
 from agent.fusion.belief import BeliefMap
 from agent.fusion.calibration import Calibration
 from agent.fusion.geojson import build_geojson, rows_from_beliefs, write_geojson
+from agent.messages import validate_message
 
 
 class OwnMapSink:
@@ -28,6 +30,7 @@ class OwnMapSink:
         self.model_for = calibration.model_lookup(kinds)
         self.beliefs = BeliefMap(self.model_for)
         self.messages = 0
+        self.skips = SkipCounter()  # spool records that are not occupancy messages
         self._latest_t: float | None = None
 
     def restore(self, messages: Iterable[dict]) -> int:
@@ -58,7 +61,13 @@ class OwnMapSink:
         return build_geojson(rows, self.stall_map, self.model_for, t)
 
     def _fuse(self, msg: dict) -> None:
-        if not msg.get("stalls"):
+        why = validate_message(msg)
+        if why is not None:
+            # A spool record damaged in a way that still decodes: never fused, counted.
+            where = f"seq {msg.get('seq')!r:.30} ({why})"
+            self.skips.skip("own map: not an occupancy message", where)
+            return
+        if not msg["stalls"]:
             return  # no map, or nothing observed: nothing to fuse
         self.beliefs.fuse_message(msg)
         self.messages += 1

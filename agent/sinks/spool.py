@@ -10,10 +10,12 @@ survives a power loss too. ``write`` returns only after both: a message the agen
 counted as written is on the medium. Power loss during a write can leave at most the last
 record of the newest file incomplete (or, on file systems that extend the size before the
 data, followed by zeros). ``scan_spool`` stops a file at its first record that is not a
-complete map and counts the rest as torn bytes; it never raises for them. A writer never
-appends to an existing file: each SpoolSink starts a fresh segment, so good records never
-follow garbage, and the torn tail stays where it is, counted, until the size bound deletes
-its file.
+complete map and counts the rest as torn bytes; it never raises for them. A whole map
+record that cannot be read (a damaged disk block; nesting or a key type beyond
+``agent.bounds``' limits) is skipped and counted, and the records after it are read. A
+writer never appends to an existing file: each SpoolSink starts a fresh segment, so good
+records never follow garbage, and the torn tail stays where it is, counted, until the size
+bound deletes its file.
 
 Size bound. Files are deleted oldest first (lowest seq) until the total is within
 ``max_total_bytes``: occupancy is perishable, so the newest messages are the valuable
@@ -28,14 +30,12 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import io
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
-
+from agent.bounds import frame_records, starts_map, unpack_record
 from agent.errors import InputError, SkipCounter
 from agent.io.atomic import fsync_dir
 from agent.messages import encode
@@ -225,34 +225,47 @@ class TornTail:
 
 
 @dataclass
+class DamagedRecord:
+    path: Path
+    offset: int
+    reason: str
+
+
+@dataclass
 class SpoolScan:
     messages: list[dict] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     torn: list[TornTail] = field(default_factory=list)
+    damaged: list[DamagedRecord] = field(default_factory=list)
 
     @property
     def torn_bytes(self) -> int:
         return sum(t.nbytes for t in self.torn)
 
 
-def _scan_file(data: bytes) -> tuple[list[dict], int]:
-    """The complete map records at the start of ``data`` and the offset just after them."""
-    unpacker = msgpack.Unpacker(io.BytesIO(data), raw=False, strict_map_key=False)
+def _scan_file(data: bytes) -> tuple[list[dict], int, list[tuple[int, str]]]:
+    """The map records at the start of ``data``, the offset just after the last of them,
+    and the (offset, reason) of those among them that could not be read (a map whose key
+    is a map, nesting beyond ``agent.bounds``' limits, a NaN...): skipped, the records
+    after them are whole. The first record that is not a map ends the file's usable part
+    (e.g. the zeros a power loss leaves: each 0x00 reads as int 0)."""
     out: list[dict] = []
+    damaged: list[tuple[int, str]] = []
     good = 0
-    try:
-        for obj in unpacker:
-            if not isinstance(obj, dict):
-                break  # e.g. the zeros a power loss leaves: each 0x00 reads as int 0
-            out.append(obj)
-            good = unpacker.tell()
-    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
-        pass  # garbage that does not even parse: the good prefix is what counts
-    return out, good
+    for start, end in frame_records(data)[0]:
+        if not starts_map(data, start):
+            break
+        msg, why = unpack_record(data[start:end])
+        if why is None:
+            out.append(msg)
+        else:
+            damaged.append((start, why))
+        good = end
+    return out, good, damaged
 
 
 def scan_spool(directory: str | Path) -> SpoolScan:
-    """Every complete message in the spool, oldest first, and what was torn."""
+    """Every complete message in the spool, oldest first, and what was torn or damaged."""
     directory = Path(directory)
     try:
         files = spool_files(directory)
@@ -268,9 +281,10 @@ def scan_spool(directory: str | Path) -> SpoolScan:
             continue  # deleted by the writer's size bound while we listed
         except OSError as e:
             raise InputError(path, f"cannot read: {e.strerror}") from None
-        msgs, good = _scan_file(data)
+        msgs, good, damaged = _scan_file(data)
         scan.messages.extend(msgs)
         scan.files.append(path)
+        scan.damaged.extend(DamagedRecord(path, off, why) for off, why in damaged)
         if good < len(data):
             scan.torn.append(TornTail(path, good, len(data) - good))
     return scan
@@ -279,27 +293,32 @@ def scan_spool(directory: str | Path) -> SpoolScan:
 def read_spool(directory: str | Path, skips: SkipCounter | None = None) -> list[dict]:
     """The spool's messages, oldest first. A torn tail is not an error: it is counted in
     ``skips`` (reason "spool torn tail", where "file:offset"; and "spool torn bytes" by
-    the byte) and left out."""
+    the byte) and left out; so is a damaged record ("spool damaged record")."""
     scan = scan_spool(directory)
     if skips is not None:
         for t in scan.torn:
             skips.skip("spool torn tail", f"{t.path}:{t.offset}")
             skips.skip("spool torn bytes", n=t.nbytes)
+        for d in scan.damaged:
+            skips.skip("spool damaged record", f"{d.path}:{d.offset} ({d.reason})")
     return scan.messages
 
 
-def last_spooled_seq(directory: str | Path) -> int | None:
+def last_spooled_seq(directory: str | Path, skips: SkipCounter | None = None) -> int | None:
     """The highest seq in the spool, reading only the newest file(s) that hold any: what
-    the daemon passes (plus one) as SeqCounter's floor. None for an empty or absent spool."""
+    the daemon passes (plus one) as SeqCounter's floor. None for an empty or absent spool.
+    Damaged records in the files read are counted in ``skips`` (as ``read_spool`` does)."""
     try:
         files = spool_files(directory)
     except FileNotFoundError:
         return None
     for path in reversed(files):
         try:
-            msgs, _ = _scan_file(path.read_bytes())
+            msgs, _, damaged = _scan_file(path.read_bytes())
         except FileNotFoundError:
             continue
+        for off, why in damaged if skips is not None else ():
+            skips.skip("spool damaged record", f"{path}:{off} ({why})")
         seqs = [
             m["seq"]
             for m in msgs
