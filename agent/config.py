@@ -10,10 +10,10 @@ otherwise look like a dead receiver. The ``[sinks]`` table is checked by
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.bounds import parse_toml
 from agent.errors import InputError
 
 
@@ -86,16 +86,14 @@ _WANT = {
 def load_config(path: str | Path) -> AgentConfig:
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except IsADirectoryError:
         raise InputError(path, "is a directory, not a config file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(path, f"not valid TOML: {e}") from None
-    return parse_config(doc, path)
+    return parse_config(parse_toml(text, path), path)
 
 
 def parse_config(doc: dict, path: str | Path) -> AgentConfig:

@@ -118,13 +118,29 @@ class FrontEnd:
         )
 
     def push_fixes(self, fixes: Fixes) -> list[Segment]:
-        if len(fixes):
-            self.stats.fixes += len(fixes)
-            self.clock.update(fixes)
-            poses = self.track.extend(fixes)
-            self._project_ready()
-            self.segmenter.push_poses(poses)
-            self.track.trim(self.track.covered_until - POSE_RETAIN_S)
+        if not len(fixes):
+            return self._advance()
+        out: list[Segment] = []
+        cuts = self.track.time_jumps(fixes.t_utc).tolist()
+        starts = [0, *cuts] if cuts[:1] != [0] else cuts
+        for a, b in zip(starts, [*starts[1:], len(fixes)], strict=True):
+            if a in cuts:
+                # The GPS clock went back: what was built on the old time is handed out
+                # now (its watermark would never come again), and the track restarts.
+                self._project_ready(final=True)
+                out += self.segmenter.close()
+                self.track.restart()
+            if b > a:
+                out += self._push_fix_run(fixes.take(slice(a, b)))
+        return out
+
+    def _push_fix_run(self, fixes: Fixes) -> list[Segment]:
+        self.stats.fixes += len(fixes)
+        self.clock.update(fixes)
+        poses = self.track.extend(fixes)
+        self._project_ready()
+        self.segmenter.push_poses(poses)
+        self.track.trim(self.track.covered_until - POSE_RETAIN_S)
         return self._advance()
 
     def close(self) -> list[Segment]:
@@ -225,7 +241,12 @@ class FrontEnd:
         )
 
     def _collect_skips(self) -> None:
-        for source in (self.decoder.skips, self.nmea.skips, self.track.skips):
+        for source in (
+            self.decoder.skips,
+            self.nmea.skips,
+            self.track.skips,
+            self.segmenter.skips,
+        ):
             self.stats.skips.merge(source)
 
 

@@ -20,6 +20,10 @@ from agent.vehicle import VehicleConfig, load_vehicle
 # Fixes are pushed this far ahead of the radar frames: a detection needs the fix after it
 # to be interpolated, and in a live stream that fix arrives within ~0.1 s.
 GPS_LEAD_S = 1.0
+# A frame received further than this from every GPS fix of the trip has a broken time (no
+# cold start takes ten minutes): it cannot be placed, and is left out.
+RADAR_FAR_S = 600.0
+R_RADAR_FAR = "radar: frame time far from every GPS fix"
 
 
 @dataclass
@@ -74,10 +78,18 @@ def replay_trip(
 
     frames = 0
     for batch in read_can_log(trip.radar, skips, fast=fast_can):
+        n_read = len(batch)
+        if key is not None:
+            batch = _near_the_fixes(batch, key, skips)
+        if not len(batch):
+            frames += n_read
+            continue
         # Within a big batch the frames are pushed in slices of about a second, so that
-        # the pipeline sees the same interleaving as a live bus.
-        edges = np.searchsorted(batch.t, np.arange(batch.t[0], batch.t[-1] + 1.0, 1.0))
-        edges = np.unique(np.concatenate([edges, [len(batch)]]))
+        # the pipeline sees the same interleaving as a live bus. (Where the second
+        # changes, not an array of every second from the first frame to the last: that
+        # one would be as long as the timestamps say, not as the log is.)
+        sec = np.floor(batch.t - batch.t[0])
+        edges = np.concatenate([np.flatnonzero(np.diff(sec) != 0) + 1, [len(batch)]])
         start = 0
         for end in edges:
             if end <= start:
@@ -86,7 +98,7 @@ def replay_trip(
             push_fixes_until(float(part.t[-1]) + GPS_LEAD_S)
             messages.extend(pipe.push_frames(part))
             start = int(end)
-        frames += len(batch)
+        frames += n_read
         if progress is not None:
             progress(frames)
     push_fixes_until(np.inf)
@@ -104,6 +116,22 @@ def replay_trip(
         duration_s=duration,
         pipeline=pipe,
     )
+
+
+def _near_the_fixes(batch, key: np.ndarray, skips: SkipCounter):
+    """The frames whose receive time lies within RADAR_FAR_S of some GPS fix's (the fixes'
+    ``key``, sorted). A frame far from every fix cannot be placed, and in the file's order
+    it would make the replay push every fix up to its time at once (a timestamp with an
+    extra digit: all of them), leaving none for the frames after it: counted, left out."""
+    i = np.searchsorted(key, batch.t)
+    lo = key[np.clip(i - 1, 0, key.size - 1)]
+    hi = key[np.clip(i, 0, key.size - 1)]
+    with np.errstate(invalid="ignore"):
+        near = np.minimum(np.abs(batch.t - lo), np.abs(hi - batch.t)) <= RADAR_FAR_S
+    if near.all():
+        return batch
+    skips.skip(R_RADAR_FAR, n=int((~near).sum()))
+    return batch.take(near)
 
 
 def fixes_time_key(fixes: Fixes) -> np.ndarray:

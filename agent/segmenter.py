@@ -6,7 +6,12 @@ lengths only mean something on a roughly straight pass. We cut there too, and wh
 cut is needed anyway:
 
 - a GPS outage: without poses the detections cannot be placed, and the car may be
-  anywhere when the fixes come back;
+  anywhere when the fixes come back (a gap beyond ``time_jump_s``, or a pose not after
+  the previous one, is counted as a time jump);
+- a position jump: a step longer than the car can drive in its time (a fix thousands of
+  km off, with valid checksums). The cut comes *before* the jumping pose, as for an
+  outage, so no segment spans the jump (its path would be thousands of km long), and it
+  is counted;
 - a maximum length or duration: bounds the memory and the latency of a segment;
 - the end of the input.
 
@@ -26,7 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.errors import SkipCounter
 from agent.points import Poses, ProjectedPoints, Segment
+
+R_POSITION_JUMP = "gps: position jump (segment cut)"
+R_TIME_FORWARD = "gps: time jumped forward (segment cut)"
 
 
 @dataclass(frozen=True)
@@ -36,6 +45,12 @@ class SegmenterParams:
     max_gap_s: float = 3.0
     max_length_m: float = 600.0
     max_duration_s: float = 300.0
+    # A step between poses longer than a car can drive in the time (250 km/h, plus the
+    # fixes' noise and multipath) is a fix in the wrong place, not motion.
+    max_speed_mps: float = 70.0
+    jump_slack_m: float = 20.0
+    # A gap longer than the longest segment is counted as a time jump, not an outage.
+    time_jump_s: float = 300.0
 
 
 class Segmenter:
@@ -50,6 +65,7 @@ class Segmenter:
         self._ref_heading: float | None = None
         self._pending: list[tuple[int, Poses, str]] = []  # closed, waiting for points
         self.segments_closed = 0
+        self.skips = SkipCounter()  # the jumps that cut a segment
 
     # -- input -------------------------------------------------------------------------
 
@@ -77,7 +93,9 @@ class Segmenter:
         prev_t = np.concatenate([[lt], t[:-1]])
         step = np.hypot(np.diff(np.concatenate([[lx], x])), np.diff(np.concatenate([[ly], y])))
         dist = self._dist_m + np.cumsum(step)
-        gap = (t - prev_t) > p.max_gap_s
+        dt = t - prev_t
+        jump = step > p.max_speed_mps * np.maximum(dt, 0.0) + p.jump_slack_m
+        gap = (dt > p.max_gap_s) | (dt < 0.0) | jump
         too_long = (dist > p.max_length_m) | ((t - self._start_t) > p.max_duration_s)
         # The reference heading: the first pose at or beyond settle_m, unless already set.
         ref = self._ref_heading
@@ -105,6 +123,11 @@ class Segmenter:
             return i + k
         if gap[k]:
             reason = "gps_outage"
+            if jump[k]:
+                reason = "position_jump"
+                self.skips.skip(R_POSITION_JUMP)
+            elif dt[k] > p.time_jump_s:
+                self.skips.skip(R_TIME_FORWARD)
             self._close(reason)
             self._start_new(float(t[k]), float(x[k]), float(y[k]))
             return i + k

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.bounds import parse_toml
 from agent.errors import InputError, read_text_file
 
 DEFAULT_PROFILE = "conti-ars-srr"
+# Sensor ids index lookup tables (agent.pipeline) and are a few bits in the radars' CAN
+# ids (0..7 on the ARS/SRR family): a byte is plenty, and 10**9 would be an 8 GB table.
+MAX_SENSOR_ID = 255
+MAX_SENSORS = 32  # a car carries 4-8 corner and side radars
 
 
 @dataclass(frozen=True)
@@ -59,11 +63,8 @@ def _num(path: Path, table: dict, key: str, default: float | None = None) -> flo
 
 def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     path = Path(path)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        # tomllib's message ends with "(at line L, column C)": keep it, it is the location.
-        raise InputError(path, f"not valid TOML: {e}") from None
+    # tomllib's message ends with "(at line L, column C)": kept, it is the location.
+    doc = parse_toml(text, path)
     veh = doc.get("vehicle", {})
     gps = doc.get("gps", {})
     radar = doc.get("radar", {})
@@ -73,14 +74,18 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     sensors_raw = radar.get("sensors", [])
     if not isinstance(sensors_raw, list) or not sensors_raw:
         raise InputError(path, "no [[radar.sensors]] given")
+    if len(sensors_raw) > MAX_SENSORS:
+        raise InputError(path, f"radar.sensors: more than {MAX_SENSORS} sensors")
     sensors = []
     seen: set[int] = set()
     for i, s in enumerate(sensors_raw):
         if not isinstance(s, dict):
             raise InputError(path, f"radar.sensors[{i}] must be a table")
         sid = s.get("id")
-        if isinstance(sid, bool) or not isinstance(sid, int) or sid < 0:
-            raise InputError(path, f"radar.sensors[{i}].id must be a non-negative integer")
+        if isinstance(sid, bool) or not isinstance(sid, int) or not 0 <= sid <= MAX_SENSOR_ID:
+            raise InputError(
+                path, f"radar.sensors[{i}].id must be an integer in 0..{MAX_SENSOR_ID}"
+            )
         if sid in seen:
             raise InputError(path, f"radar.sensors: sensor id {sid} given twice")
         seen.add(sid)

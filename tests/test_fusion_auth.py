@@ -122,7 +122,7 @@ def test_key_file_round_trip_and_add_key(tmp_path):
         ('[keys]\n"probe-01" = "00ff"\n', "shorter than 16"),
         ('[keys]\n"probe-01" = 5\n', "hex string"),
         ("keys = 3\n", "must be a table"),
-        ("[keys\n", "not TOML"),
+        ("[keys\n", "not valid TOML"),
     ],
 )
 def test_bad_key_files_are_input_errors(tmp_path, text, match):

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
+from agent.bounds import parse_json
 from agent.errors import InputError
 
 
@@ -127,13 +127,12 @@ def run(args: argparse.Namespace) -> int:
 
     for path in args.evaluation:
         try:
-            doc = json.loads(Path(path).read_text(encoding="utf-8"))
+            text = Path(path).read_text(encoding="utf-8")
         except FileNotFoundError:
             raise InputError(path, "no such file") from None
         except (OSError, UnicodeDecodeError) as e:
             raise InputError(path, f"cannot read: {e}") from None
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"not JSON: {e.msg}", line=e.lineno) from None
+        doc = parse_json(text, path)
         c, names = counts_from_evaluate_json(doc, path)
         merge_counts(counts, c)
         add_segments(segments_from_evaluate_json(doc))

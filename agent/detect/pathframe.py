@@ -17,6 +17,9 @@ from scipy.spatial import cKDTree
 from agent.points import Poses
 
 _STEP_M = 0.1  # resampling step of the path
+# At most this many samples (20 km at 0.1 m; the segmenter cuts segments at 600 m): no
+# array sized by a distance the input could make as long as it likes.
+_MAX_SAMPLES = 200_000
 _SMOOTH_M = 4.0  # moving-average window along the path
 
 
@@ -59,7 +62,7 @@ class PathFrame:
             s = np.array([0.0, _STEP_M])
             return PathFrame(s, np.array([[x0, y0], [x0, y0]]) + s[:, None] * t, np.tile(t, (2, 1)))
         cum = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
-        n = max(2, int(np.ceil(cum[-1] / _STEP_M)) + 1)
+        n = min(max(2, int(np.ceil(cum[-1] / _STEP_M)) + 1), _MAX_SAMPLES)
         s = np.linspace(0.0, cum[-1], n)
         px = np.interp(s, cum, x)
         py = np.interp(s, cum, y)

@@ -32,12 +32,11 @@ import hashlib
 import hmac as hmac_mod
 import re
 import secrets
-import tomllib
 from pathlib import Path
 
 import msgpack
 
-from agent.bounds import MAX_DEPTH
+from agent.bounds import MAX_DEPTH, parse_toml
 from agent.errors import InputError
 from agent.io.atomic import write_atomic
 
@@ -133,10 +132,7 @@ def load_keys(path: str | Path) -> dict[str, bytes]:
         raise InputError(path, "no such key file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read: {e}") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(path, f"not TOML: {e}") from None
+    doc = parse_toml(text, path)
     table = doc.get("keys", {})
     if not isinstance(table, dict):
         raise InputError(path, '[keys] must be a table of vehicle_id = "hex key"')

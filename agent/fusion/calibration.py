@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -53,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.bounds import parse_json, parse_toml
 from agent.errors import InputError
 from agent.fusion.belief import Markov, Measurement, StallModel
 from agent.io.atomic import write_atomic
@@ -656,15 +656,9 @@ def load_calibration(path: str | Path) -> Calibration:
     except UnicodeDecodeError:
         raise InputError(path, "not UTF-8 text") from None
     if text.lstrip().startswith("{"):
-        try:
-            doc = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"not JSON: {e.msg}", line=e.lineno) from None
+        doc = parse_json(text, path)
     else:
-        try:
-            doc = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise InputError(path, f"neither JSON nor TOML: {e}") from None
+        doc = parse_toml(text, path)
     return parse_calibration(doc, str(path))
 
 

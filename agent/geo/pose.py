@@ -29,6 +29,10 @@ across +-pi, so that linear interpolation between two poses never spins the wron
   without the heading); such fixes are counted in ``skips``.
 - Speed: the fix's speed over ground, else the displacement between consecutive fixes.
 - Poses must increase in time; a fix not after the previous one is dropped and counted.
+  A fix more than ``MAX_TIME_BACK_S`` before the previous one is the clock going back
+  (one epoch dated 30 years ahead and then the right time again, or a week rollover): the
+  caller restarts the track there (``time_jumps``, ``restart``), so that one bad date
+  does not make every later fix "not after the previous one".
 
 Interpolation is linear between the two fixes that bracket a time (heading on the
 unwrapped angle). It is trusted (``ok``) only when a fix lies within ``tolerance_s`` of
@@ -62,6 +66,10 @@ from agent.points import Poses
 R_NOT_INCREASING = "gps: fix time not after the previous fix"
 R_NO_HEADING = "gps: fix before the first heading (standing still or no course)"
 R_NO_POSITION = "gps: fix outside the trip's projection"
+R_TIME_BACK = "gps: time jumped back (segment cut)"
+# A receiver repeats an epoch a second or two late at most; a fix further back than this
+# is the clock going back (a bad date, a rollover): the track restarts from it.
+MAX_TIME_BACK_S = 10.0
 
 _T, _X, _Y, _H, _V = range(5)
 
@@ -132,6 +140,26 @@ class PoseTrack:
         return self._end - self._start
 
     # -- input ---------------------------------------------------------------------------
+
+    def time_jumps(self, t_utc: np.ndarray) -> np.ndarray:
+        """Indices of the fixes (GPS times, in the order given) that lie more than
+        MAX_TIME_BACK_S before the fix just before them (the track's last fix for the
+        first): where the caller restarts the track."""
+        t = np.asarray(t_utc, float)
+        if not t.size:
+            return np.zeros(0, np.int64)
+        prev = np.concatenate([[self._last_t], t[:-1]])
+        with np.errstate(invalid="ignore"):
+            return np.flatnonzero(t < prev - MAX_TIME_BACK_S)
+
+    def restart(self) -> None:
+        """Forgets the retained poses and the last fix: the next fix starts a new track
+        (its clock went back). The projection and the fix intervals stay."""
+        self._start = self._end = 0
+        self._last_t = -math.inf
+        self._last_xa = self._last_ya = self._last_h = math.nan
+        self._anchor = None
+        self.skips.skip(R_TIME_BACK)
 
     def extend(self, fixes: Fixes) -> Poses:
         """Adds fixes (in time order, GPS times); returns the poses they gave."""

@@ -64,7 +64,12 @@ KNOT_MPS = 1852.0 / 3600.0
 _EPOCH_ORDINAL = date(1970, 1, 1).toordinal()
 _DAY_S = 86400.0
 
-_HOST_PREFIX = re.compile(r"\(\s*(\d+(?:\.\d*)?)\s*\)\s*")
+# At most 12 + 9 digits: a time in seconds to the nanosecond until the year 33658. More
+# is no clock of ours (400 digits read as infinity).
+_HOST_PREFIX = re.compile(r"\(\s*(\d{1,12}(?:\.\d{0,9})?)\s*\)\s*")
+# NMEA 0183 caps a sentence at 82 characters; a line of several spliced sentences with a
+# host prefix stays far below this. Longer: not worth splitting into pieces.
+MAX_LINE_CHARS = 1024
 _SPLIT = re.compile(r"(?=[$!])")
 _HEX = frozenset("0123456789ABCDEFabcdef")
 
@@ -85,6 +90,7 @@ R_BAD_FIELD = "nmea: unreadable field"
 R_NO_TIME = "nmea: fix without time"
 R_NOT_TEXT = "nmea: not text"
 R_INTERNAL = "nmea: unparseable line"
+R_TOO_LONG = "nmea: line too long"
 R_STATUS_V = "nmea: fix not valid (RMC status V)"
 R_QUALITY = "nmea: fix not valid (GGA quality)"
 R_NO_POSITION = "nmea: fix without position"
@@ -315,6 +321,9 @@ class NmeaParser:
             else:
                 self.skips.skip(R_NOT_TEXT, f"{src}:{n}")
                 return
+        if len(line) > MAX_LINE_CHARS:
+            self.skips.skip(R_TOO_LONG, f"{src}:{n}")
+            return
         s = line.strip()
         if not s or s[0] == "#":  # blank lines and log headers (gpsd's test logs have them)
             return

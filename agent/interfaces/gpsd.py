@@ -8,6 +8,7 @@ same as with a serial receiver.
 from __future__ import annotations
 
 import json
+import math
 import queue
 import socket
 import time
@@ -18,22 +19,66 @@ import numpy as np
 from agent.gps.fixes import Fixes
 from agent.interfaces.reconnecting import ReconnectingReader
 
+# gpsd's longest reports (SKY with every satellite in view) are a few KB; a "line" longer
+# than this is not gpsd talking, and is dropped instead of being buffered forever.
+MAX_LINE_BYTES = 1 << 16
 
-def tpv_to_fixes(reports: list[dict], t_host: list[float]) -> Fixes:
-    rows = []
-    for r, th in zip(reports, t_host, strict=True):
-        if r.get("class") != "TPV" or int(r.get("mode", 0)) < 2:
-            continue
-        lat, lon, ts = r.get("lat"), r.get("lon"), r.get("time")
-        if lat is None or lon is None or ts is None or (lat == 0.0 and lon == 0.0):
+
+def _finite(v, lo: float = -math.inf, hi: float = math.inf) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) and lo <= f <= hi else None
+
+
+def decode_reports(lines: list[bytes]) -> tuple[list[dict], int]:
+    """gpsd's JSON lines -> (the reports that are JSON objects, how many lines were not)."""
+    reports, bad = [], 0
+    for line in lines:
+        if not line.strip():
             continue
         try:
-            t_utc = datetime.fromisoformat(ts.replace("Z", "+00:00")).timestamp()
-        except ValueError:
-            continue
-        rows.append(
-            (t_utc, th, lat, lon, r.get("speed", np.nan), r.get("track", np.nan), np.nan, 1, np.nan)
-        )
+            r = json.loads(line) if len(line) <= MAX_LINE_BYTES else None
+        except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError too
+            r = None
+        if isinstance(r, dict):
+            reports.append(r)
+        else:
+            bad += 1
+    return reports, bad
+
+
+def _tpv_row(r: dict, th: float) -> tuple | None:
+    """A TPV report's Fixes row, or None when it is not a usable fix."""
+    if r.get("class") != "TPV":
+        return None
+    mode = r.get("mode", 0)
+    if isinstance(mode, bool) or not isinstance(mode, int) or mode < 2:
+        return None
+    lat, lon, ts = _finite(r.get("lat"), -90, 90), _finite(r.get("lon"), -180, 180), r.get("time")
+    if lat is None or lon is None or not isinstance(ts, str) or (lat == 0.0 and lon == 0.0):
+        return None
+    try:
+        t_utc = datetime.fromisoformat(ts.replace("Z", "+00:00")).timestamp()
+    except (ValueError, OverflowError, OSError):
+        return None
+    speed, track = _finite(r.get("speed"), 0.0), _finite(r.get("track"), 0.0, 360.0)
+    speed = np.nan if speed is None else speed
+    track = np.nan if track is None else track
+    return (t_utc, th, lat, lon, speed, track, np.nan, 1, np.nan)
+
+
+def tpv_to_fixes(reports: list[dict], t_host: list[float]) -> Fixes:
+    """The TPV reports with a fix (mode >= 2, a real position and time) as Fixes; anything
+    else (other classes, missing or non-numeric fields) is left out."""
+    rows = []
+    for r, th in zip(reports, t_host, strict=True):
+        row = _tpv_row(r, th) if isinstance(r, dict) else None
+        if row is not None:
+            rows.append(row)
     if not rows:
         return Fixes.empty()
     a = np.array(rows, dtype=float)
@@ -78,12 +123,12 @@ class GpsdReader(ReconnectingReader):
             now = time.time()
             buf += chunk
             *lines, buf = buf.split(b"\n")
-            reports = []
-            for line in lines:
-                try:
-                    reports.append(json.loads(line))
-                except (json.JSONDecodeError, UnicodeDecodeError):
-                    self.counts["bad_json"] += 1
+            if len(buf) > MAX_LINE_BYTES:
+                self.counts["bad_json"] += 1  # no newline in sight: not gpsd
+                buf = b""
+            reports, bad = decode_reports(lines)
+            if bad:
+                self.counts["bad_json"] += bad
             fixes = tpv_to_fixes(reports, [now] * len(reports))
             if len(fixes):
                 # Never block the socket: a consumer that stopped is counted, not waited for.

@@ -48,8 +48,11 @@ _LINE = re.compile(
     r"\((?P<ts>\d+(?:\.\d+)?)\)[ \t]+(?P<iface>\S+)[ \t]+"
     r"(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#"
     r"(?P<data>(?:[0-9A-Fa-f]{2}){0,8}|[Rr]\d?|#[0-9A-Fa-f](?:[0-9A-Fa-f]{2}){0,64})"
-    r"(?:[ \t]+[RrTt])?"
+    r"(?:[ \t]+(?P<dir>[RrTt]))?"
 )
+# The longest line of the grammar (a 64-byte FD frame, a 15-character interface name and
+# a 20-digit time) is ~190 characters; a longer one is damaged without a closer look.
+MAX_LINE_CHARS = 256
 
 CANDUMP_SUFFIXES = (".log",)
 OTHER_SUFFIXES = (".asc", ".blf", ".trc")
@@ -108,7 +111,7 @@ class CandumpLineFilter:
             self.n_lines += 1
             reason = classify_candump_line(s)
             if reason is None:
-                return s + "\n"
+                return _normalized(s)
             self.skips.skip(reason, f"{self._path}:{self.line_no}")
         raise StopIteration
 
@@ -124,8 +127,21 @@ def _lines_until_error(f, path: str, skips: SkipCounter):
         skips.skip(R_UNREADABLE, f"{path} ({e})")
 
 
+def _normalized(s: str) -> str:
+    """A line of the grammar (fields apart by spaces or tabs) with single spaces, as
+    python-can's reader wants it: it splits a line on any whitespace and knows the
+    direction flag only after a space, so a tab would make it read another frame (or
+    none) than the numpy path does."""
+    m = _LINE.fullmatch(s)
+    d = m.group("dir")
+    tail = f" {d}" if d else ""
+    return f"({m.group('ts')}) {m.group('iface')} {m.group('id')}#{m.group('data')}{tail}\n"
+
+
 def classify_candump_line(s: str) -> str | None:
     """None for a classic data-frame line python-can can parse, else the skip reason."""
+    if len(s) > MAX_LINE_CHARS:
+        return R_DAMAGED
     m = _LINE.fullmatch(s)
     if m is None:
         return R_DAMAGED
@@ -167,7 +183,7 @@ def read_can_log(
     try:
         with _open_binary(path) as f:
             head = f.read(1)
-    except (OSError, EOFError, gzip.BadGzipFile) as e:
+    except (OSError, EOFError, zlib.error) as e:  # BadGzipFile is an OSError
         raise InputError(path, f"cannot read: {e}") from None
     if not head:
         skips.skip(R_EMPTY, str(path))
@@ -381,7 +397,7 @@ def _layout(line: bytes) -> dict | None:
     if sp2 <= close + 2:
         return None
     iface = line[close + 2 : sp2]
-    if any(c in iface for c in b"\t\r\x0b\x0c"):
+    if any(c < 32 or c == 127 for c in iface):
         return None
     hashp = line.find(b"#", sp2 + 1)
     id_len = hashp - sp2 - 1
@@ -447,16 +463,24 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
     lens = ends - starts
+    # A line with a control byte in it (a tab, a NUL, a vertical tab...) goes to the
+    # line-by-line parser, which reads it as the python-can path does (whitespace is
+    # whitespace there, and a NUL is not).
+    ctrl = ((arr < 32) & (arr != 10)) | (arr == 127)
+    ctrl[:-1] &= ~((arr[:-1] == 13) & (arr[1:] == 10))  # CRLF endings stay on the fast path
+    ctrl = np.flatnonzero(ctrl)
+    odd = np.zeros(n, bool)
+    odd[np.searchsorted(ends, ctrl)] = True
     t_all = np.zeros(n)
     id_all = np.zeros(n, np.int64)
     dlc_all = np.zeros(n, np.int64)
     data_all = np.zeros((n, 8), np.uint8)
     done = np.zeros(n, bool)
-    uniq, counts = np.unique(lens, return_counts=True)
+    uniq, counts = np.unique(lens[~odd], return_counts=True)
     for L, cnt in zip(uniq.tolist(), counts.tolist(), strict=True):
         if cnt < _MIN_FAST_GROUP or L < 8:
             continue
-        rows = np.flatnonzero(lens == L)
+        rows = np.flatnonzero((lens == L) & ~odd)
         M = arr[starts[rows][:, None] + np.arange(L)]
         left = np.ones(rows.size, bool)
         for _ in range(4):  # a few layouts per length (two interfaces, 3- and 8-digit ids)
@@ -475,13 +499,18 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
             done[r] = True
             left[hit] = False
             left[cand[0]] = False  # never the same first line twice
-    rest = np.flatnonzero(~done)
     n_nonblank = int(done.sum())
-    if rest.size:
+    for rest, general in ((np.flatnonzero(~done & ~odd), True), (np.flatnonzero(odd), False)):
+        if not rest.size:
+            continue
         lines = [
             block[a:b] for a, b in zip(starts[rest].tolist(), ends[rest].tolist(), strict=True)
         ]
-        idx, t, ids, dlc, data, n_ne = _parse_general(lines, line_base + rest + 1, path, skips)
+        numbers = line_base + rest + 1
+        if general:
+            idx, t, ids, dlc, data, n_ne = _parse_general(lines, numbers, path, skips)
+        else:
+            idx, t, ids, dlc, data, n_ne = _parse_slow(lines, numbers, path, skips)
         r = rest[idx]
         t_all[r], id_all[r], dlc_all[r], data_all[r] = t, ids, dlc, data
         done[r] = True
@@ -501,11 +530,10 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
 
 def _parse_lines(lines: list[bytes], line_base: int, path: Path, skips: SkipCounter):
     """(FrameBatch, number of non-blank lines) of one block; line numbers from line_base+1."""
-    n = len(lines)
-    if n == 0:
+    if not lines:
         return FrameBatch.empty(), 0
-    idx, t, ids, dlc, data, n_ne = _parse_general(lines, line_base + np.arange(n) + 1, path, skips)
-    batch = FrameBatch(t=t, can_id=ids.astype(np.uint32), dlc=dlc.astype(np.uint8), data=data)
+    block = b"".join(x + b"\n" for x in lines)
+    batch, n_ne, _ = _parse_block(block, line_base, path, skips)
     return batch, n_ne
 
 
@@ -513,9 +541,11 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
     """Any lines: (indices of the frames kept, their t, id, dlc, data, non-blank lines);
     ``numbers`` are the lines' numbers in the file, for the skip reports."""
     n = len(lines)
-    arr = np.array(lines)  # S<longest line>
-    # One spare NUL column at the end (W): clipped indices land there. Lines longer than
-    # W are cut and go the slow way (their last column is not NUL).
+    # Cut to _WIDTH + 1 bytes first: a matrix as wide as the longest line would cost
+    # (lines x longest) bytes. One spare NUL column at the end (W): clipped indices land
+    # there. Lines longer than W go the slow way (their last column is not NUL; these
+    # lines hold no NUL, _parse_block sends those elsewhere).
+    arr = np.array([x[: _WIDTH + 1] for x in lines])  # S<longest, at most _WIDTH + 1>
     W = min(arr.itemsize, _WIDTH)
     u = arr.astype(f"S{W + 1}").view(np.uint8).reshape(n, W + 1)
     # Strip trailing whitespace (\r, spaces) as str.strip() would.
@@ -594,20 +624,43 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
     t_all, id_all, dlc_all, data_all = t, id_val, data_len // 2, data
     keep = fast_ok.copy()
     if slow.size:
-        # Lines the vectorized parser does not take (rare): check them one by one exactly as
-        # the python-can path does; valid ones (e.g. > 15 timestamp digits) are parsed in Python.
-        for i in slow.tolist():
-            s = lines[i].decode("ascii", "replace").strip()
-            reason = classify_candump_line(s)
-            if reason is not None:
-                skips.skip(reason, f"{path}:{int(numbers[i])}")
-                continue
-            m = _LINE.fullmatch(s)
-            t_all[i] = float(m.group("ts"))
-            id_all[i] = frame_key(int(m.group("id"), 16), len(m.group("id")) == 8)
-            d = bytes.fromhex(m.group("data"))
-            dlc_all[i] = len(d)
-            data_all[i] = np.frombuffer(d + bytes(8 - len(d)), np.uint8)
-            keep[i] = True
+        # Lines the vectorized parser does not take (rare): one by one, as python-can's
+        # path reads them.
+        sub = [lines[i] for i in slow.tolist()]
+        k, ts, ids, dlc, dat, _ = _parse_slow(sub, numbers[slow], path, skips)
+        j = slow[k]
+        t_all[j], id_all[j], dlc_all[j], data_all[j] = ts, ids, dlc, dat
+        keep[j] = True
     idx = np.flatnonzero(keep)
     return idx, t_all[idx], id_all[idx], dlc_all[idx], data_all[idx], int((~blank).sum())
+
+
+def _parse_slow(lines: list[bytes], numbers: np.ndarray, path: Path, skips: SkipCounter):
+    """Lines one by one, checked exactly as the python-can path checks them (valid ones,
+    e.g. with > 15 timestamp digits, are parsed in Python): the same tuple as
+    ``_parse_general``."""
+    n = len(lines)
+    t = np.zeros(n)
+    ids = np.zeros(n, np.int64)
+    dlc = np.zeros(n, np.int64)
+    data = np.zeros((n, 8), np.uint8)
+    keep = np.zeros(n, bool)
+    nonblank = 0
+    for i, raw in enumerate(lines):
+        s = raw.decode("ascii", "replace").strip()
+        if not s:
+            continue
+        nonblank += 1
+        reason = classify_candump_line(s)
+        if reason is not None:
+            skips.skip(reason, f"{path}:{int(numbers[i])}")
+            continue
+        m = _LINE.fullmatch(s)
+        t[i] = float(m.group("ts"))
+        ids[i] = frame_key(int(m.group("id"), 16), len(m.group("id")) == 8)
+        d = bytes.fromhex(m.group("data"))
+        dlc[i] = len(d)
+        data[i] = np.frombuffer(d + bytes(8 - len(d)), np.uint8)
+        keep[i] = True
+    idx = np.flatnonzero(keep)
+    return idx, t[idx], ids[idx], dlc[idx], data[idx], nonblank

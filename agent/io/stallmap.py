@@ -26,10 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.bounds import parse_json
 from agent.errors import InputError, SkipCounter
 from agent.geo.projection import UtmProjection
 
 KINDS = ("perpendicular", "parallel", "angled")
+# A stall has 4 corners, a mapped one with rounded ends a dozen or two; the outline checks
+# (self-intersection) are quadratic in the corners, so a 3,000-corner "stall" is refused.
+MAX_CORNERS = 64
+# Far more than a city's stalls (a map is matched to every segment: it must fit memory).
+MAX_STALLS = 200_000
 
 # OSM values that say how a stall lies to its aisle or road.
 _OSM_KIND = {
@@ -249,7 +255,10 @@ def infer_kind(polys_m: list[np.ndarray]) -> list[str]:
 def _num(v) -> float | None:
     if isinstance(v, bool) or not isinstance(v, int | float):
         return None
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # an integer of hundreds of digits
+        return None
     return f if math.isfinite(f) else None
 
 
@@ -261,6 +270,8 @@ def _parse_ring(geom) -> tuple[np.ndarray | None, str | None]:
     rings = geom.get("coordinates")
     if not isinstance(rings, list) or not rings or not isinstance(rings[0], list):
         return None, "no polygon coordinates"
+    if len(rings[0]) > MAX_CORNERS + 1:  # + 1: the closing corner
+        return None, f"more than {MAX_CORNERS} corners"
     pts = []
     for pos in rings[0]:
         if not isinstance(pos, list | tuple) or len(pos) < 2:
@@ -321,11 +332,10 @@ def load_stall_map(path: str | Path, skips: SkipCounter) -> StallMap:
     return parse_stall_map(text, path, skips)
 
 
-def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap:
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not JSON: {e.msg} (column {e.colno})", line=e.lineno) from None
+def parse_stall_map(
+    text: str, path: str | Path, skips: SkipCounter, max_stalls: int = MAX_STALLS
+) -> StallMap:
+    doc = parse_json(text, path)
     if not isinstance(doc, dict) or doc.get("type") != "FeatureCollection":
         raise InputError(path, "not a GeoJSON FeatureCollection")
     feats = doc.get("features")
@@ -337,6 +347,9 @@ def parse_stall_map(text: str, path: str | Path, skips: SkipCounter) -> StallMap
     seen: set[str] = set()
     for n, feat in enumerate(feats, 1):
         where = f"{path}: feature {n}"
+        if len(ids) >= max_stalls:
+            skips.skip(f"stall map: more than {max_stalls} stalls", where)
+            continue
         if not isinstance(feat, dict) or feat.get("type") != "Feature":
             skips.skip("stall map: not a Feature", where)
             continue

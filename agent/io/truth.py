@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.bounds import parse_json
 from agent.errors import InputError, read_text_file
 
 
@@ -27,32 +28,61 @@ class Truth:
         return self.occupied.get(stall_id)
 
 
-def parse_truth(text: str, where: str = "truth.json") -> Truth:
+def _num(v) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
     try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(where, f"not JSON: {e.msg}", line=e.lineno) from None
+        f = float(v)
+    except OverflowError:  # an integer of hundreds of digits
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _stall_id(v) -> str | None:
+    """A stall id as the map and the messages write it: a string, or a bare number."""
+    if isinstance(v, str) and v:
+        return v
+    if isinstance(v, int) and not isinstance(v, bool):
+        return str(v)
+    return None
+
+
+def parse_truth(text: str, where: str = "truth.json") -> Truth:
+    doc = parse_json(text, where)
     if not isinstance(doc, dict) or not isinstance(doc.get("stalls", []), list):
         raise InputError(where, "expected an object with a 'stalls' list")
     occupied: dict[str, bool] = {}
     for i, s in enumerate(doc.get("stalls", [])):
-        if not isinstance(s, dict) or "id" not in s or not isinstance(s.get("occupied"), bool):
+        sid = _stall_id(s.get("id")) if isinstance(s, dict) else None
+        if sid is None or not isinstance(s.get("occupied"), bool):
             raise InputError(where, f"stalls[{i}] needs an 'id' and a boolean 'occupied'")
-        occupied[str(s["id"])] = s["occupied"]
+        occupied[sid] = s["occupied"]
     intervals: dict[str, list[tuple[float, float]]] = {}
-    for i, item in enumerate(doc.get("intervals", []) or []):
-        try:
-            intervals[str(item["id"])] = [(float(a), float(b)) for a, b in item["occupied"]]
-        except (KeyError, TypeError, ValueError):
+    raw = doc.get("intervals", [])
+    if raw is not None and not isinstance(raw, list):
+        raise InputError(where, "'intervals' must be a list of {'id', 'occupied': [[t0, t1]]}")
+    for i, item in enumerate(raw or []):
+        spans = item.get("occupied") if isinstance(item, dict) else None
+        sid = _stall_id(item.get("id")) if isinstance(item, dict) else None
+        pairs = []
+        for pair in spans if isinstance(spans, list) else [None]:
+            t = [_num(x) for x in pair] if isinstance(pair, list) and len(pair) == 2 else []
+            if len(t) != 2 or None in t:
+                pairs = None
+                break
+            pairs.append((t[0], t[1]))
+        if sid is None or pairs is None:
             raise InputError(
-                where, f"intervals[{i}] needs 'id' and 'occupied': [[t0, t1], ...]"
-            ) from None
+                where, f"intervals[{i}] needs 'id' and 'occupied': [[t0, t1], ...] (numbers)"
+            )
+        intervals[sid] = pairs
     passed = doc.get("passed")
-    return Truth(
-        occupied=occupied,
-        intervals=intervals,
-        passed=None if passed is None else frozenset(str(p) for p in passed),
-    )
+    if passed is not None:
+        ids = [_stall_id(p) for p in passed] if isinstance(passed, list) else [None]
+        if None in ids:
+            raise InputError(where, "'passed' must be a list of stall ids")
+        passed = frozenset(ids)
+    return Truth(occupied=occupied, intervals=intervals, passed=passed)
 
 
 def load_truth(path: str | Path) -> Truth:
