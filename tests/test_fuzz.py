@@ -1,0 +1,92 @@
+"""The fuzz smoke run (issue 16, item 2): every target of agent.fuzz, a few hundred inputs
+each with a fixed seed (the same inputs every run), in a child process under the same
+memory limit and per-input time limit as the long run (``python -m agent.fuzz``).
+
+Below it, the defects the fuzzer found, each as the smallest input it shrank them to.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("hypothesis")  # the test extra; tests/run.sh installs it
+
+from agent.errors import InputError, SkipCounter  # noqa: E402
+from agent.fuzz.targets import TARGETS  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE_INPUTS = {"pipeline": 60}  # a whole pipeline per input: fewer
+DEFAULT_INPUTS = 150
+SEED = 16
+
+
+@pytest.mark.parametrize("name", sorted(TARGETS))
+def test_fuzz_smoke(name, tmp_path):
+    n = SMOKE_INPUTS.get(name, DEFAULT_INPUTS)
+    out = tmp_path / "fuzz.json"
+    cmd = [
+        sys.executable, "-m", "agent.fuzz", "--target", name, "--inputs", str(n),
+        "--seed", str(SEED), "--timeout-s", "60", "--memory-mb", "3072",
+        "--json", str(out),
+    ]  # fmt: skip
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=1200)
+    assert out.exists(), p.stderr[-3000:]
+    [r] = json.loads(out.read_text())
+    assert r["defects"] == [], json.dumps(r["defects"], indent=1)[:4000]
+    assert p.returncode == 0, p.stdout[-2000:]
+    assert r["inputs"] >= n  # every input ran (shrinking adds none: no defect)
+
+
+def test_the_runner_reports_a_defect_with_its_input():
+    """The harness itself: a check that fails for some inputs is reported, shrunk."""
+    from hypothesis import strategies as st
+
+    from agent.fuzz.runner import fuzz
+    from agent.fuzz.targets import Target
+
+    def check(x: bytes) -> None:
+        if b"\x07" in x:
+            raise ValueError("a bell")
+        if b"\x08" in x:
+            raise InputError("f", "ours: allowed")
+
+    r = fuzz(Target("t", "", lambda: st.binary(), check), 400, seed=1, max_defects=1)
+    assert len(r.defects) == 1 and r.defects[0].error == "ValueError: a bell"
+    assert r.defects[0].example == repr(b"\x07")  # shrunk to the smallest
+    assert r.own_errors > 0
+
+
+def test_the_runner_stops_a_hang():
+    from hypothesis import strategies as st
+
+    from agent.fuzz.runner import fuzz
+    from agent.fuzz.targets import Target
+
+    def check(x: int) -> None:
+        while x > 5:
+            pass
+
+    r = fuzz(Target("t", "", lambda: st.integers(0, 10), check), 50, timeout_s=0.5, shrink=False)
+    assert r.defects and r.defects[0].error.startswith("Hang")
+
+
+# ------------------------------------------------------------- defects the fuzzer found
+
+
+def test_found_a_gz_log_whose_first_block_is_corrupt(tmp_path):
+    """zlib.error escaped read_can_log when the very first read of a .gz failed."""
+    from agent.io.canlog import read_can_log
+
+    raw = bytearray(gzip.compress(b"(1715695200.074900) can0 60A#02000110\n", mtime=0))
+    raw[int(0.7 * len(raw))] ^= 1 << 3
+    p = tmp_path / "r.log.gz"
+    p.write_bytes(bytes(raw))
+    for fast in (False, True):
+        with pytest.raises(InputError, match="cannot read"):
+            list(read_can_log(p, SkipCounter(), fast=fast))
