@@ -52,6 +52,9 @@ R_NOT_FINITE = "a number is not finite (NaN or infinity)"
 R_TYPE = "a value of a type messages do not carry"
 
 
+_PLAIN = frozenset((type(None), bool, int, str, bytes))
+
+
 def check_tree(value: object, max_depth: int = MAX_DEPTH, wire: bool = False) -> str | None:
     """None when ``value`` nests at most ``max_depth`` containers deep and, with ``wire``
     (a message), holds only msgpack's plain types, string map keys and finite numbers;
@@ -59,19 +62,26 @@ def check_tree(value: object, max_depth: int = MAX_DEPTH, wire: bool = False) ->
     stack = [(value, 0)]
     while stack:
         v, depth = stack.pop()
-        if isinstance(v, dict | list | tuple):
+        t = type(v)
+        if t is dict or t is list or t is tuple:
             if depth >= max_depth:
                 return R_TOO_DEEP
-            if isinstance(v, dict):
-                if wire and not all(isinstance(k, str) for k in v):
+            if t is dict:
+                if wire and not all(type(k) is str for k in v):
                     return R_KEY_TYPE
                 items = v.values()
             else:
                 items = v
             for x in items:
-                if isinstance(x, dict | list | tuple):
+                tx = type(x)
+                if tx is dict or tx is list or tx is tuple:
                     stack.append((x, depth + 1))
-                elif wire and (why := _wire_scalar(x)) is not None:
+                elif not wire or tx in _PLAIN:
+                    continue
+                elif tx is float:
+                    if not math.isfinite(x):
+                        return R_NOT_FINITE
+                elif (why := _wire_scalar(x)) is not None:
                     return why
         elif wire and (why := _wire_scalar(v)) is not None:
             return why
@@ -83,6 +93,8 @@ def _wire_scalar(v: object) -> str | None:
         return None if math.isfinite(v) else R_NOT_FINITE
     if v is None or isinstance(v, bool | int | str | bytes):
         return None
+    if isinstance(v, dict | list | tuple):
+        return R_TYPE  # a subclass: not what a decoder builds
     return R_TYPE
 
 

@@ -185,10 +185,12 @@ def _is_id(v) -> bool:
     return isinstance(v, str) and 0 < len(v) <= MAX_ID_LEN and v.isprintable() and v.strip() == v
 
 
-def validate_message(msg) -> str | None:
+def validate_message(msg, tree_checked: bool = False) -> str | None:
     """None for a well-formed occupancy message (interfaces.md section 6), else why not (a
     counter reason). What every reader of messages from outside checks before use: the
-    fusion ingest, the car's own map rebuilt from its spool, the evaluation."""
+    fusion ingest, the car's own map rebuilt from its spool, the evaluation.
+    ``tree_checked``: the value came from ``agent.bounds.unpack_record`` (or
+    ``iter_messages``), which checked its nesting, key types and numbers already."""
     if not isinstance(msg, dict):
         return "not a map"
     if msg.get("schema") != SCHEMA:
@@ -226,7 +228,4 @@ def validate_message(msg) -> str | None:
             return f"bad {key}"
     # NaN anywhere (an unchecked field too) is malformed: a reader that trusts one number
     # of a message would trust the others.
-    why = check_tree(msg, wire=True)
-    if why is not None:
-        return why
-    return None
+    return None if tree_checked else check_tree(msg, wire=True)

@@ -105,6 +105,22 @@ def add_parser(sub) -> None:
         "negative: no check)",
     )
     p.add_argument(
+        "--rcvbuf",
+        type=int,
+        default=16 << 20,
+        metavar="BYTES",
+        help="each UDP/Unix socket's receive queue (default 16 MiB; the kernel caps it at "
+        "net.core.rmem_max unless the service has CAP_NET_ADMIN); drops are in /stats",
+    )
+    p.add_argument(
+        "--max-age",
+        type=float,
+        default=7 * 86400.0,
+        metavar="S",
+        help="count signed segments ending more than S before this clock as stale, not "
+        "fused (default 604800, a week; negative: no check, for replays of old trips)",
+    )
+    p.add_argument(
         "--map-time",
         choices=("now", "latest"),
         default="now",
@@ -177,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
         geojson_interval_s=max(args.geojson_interval, 0.1),
         spool_interval_s=max(args.spool_interval, 0.05),
         max_future_s=None if args.max_future < 0 else args.max_future,
+        max_age_s=None if args.max_age < 0 else args.max_age,
+        rcvbuf_bytes=max(args.rcvbuf, 1),
         map_time=args.map_time,
     )
     with FusionService(cfg) as svc:
@@ -186,7 +204,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"read {n} spool records: {st['accepted']} accepted, {st['malformed']} "
                 f"malformed, {st['forged']} forged, {st['replayed']} replayed, "
-                f"{st['unknown_vehicle']} from unknown vehicles (totals in {cfg.db})"
+                f"{st['stale']} stale, {st['unknown_vehicle']} from unknown vehicles "
+                f"(totals in {cfg.db})"
             )
     return 0
 

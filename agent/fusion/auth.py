@@ -49,42 +49,56 @@ class CanonicalError(ValueError):
     """A value that has no canonical form (a non-string map key, an unknown type)."""
 
 
-def canonical_bytes(msg: dict) -> bytes:
-    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``.
+_SCALARS = frozenset((type(None), bool, int, float, str, bytes))
 
-    Written with an explicit stack, not by recursion, and refused beyond
+
+def canonical_value(msg: dict) -> dict:
+    """``msg`` without ``"hmac"``, every map's keys in ascending order (code point order
+    is UTF-8 byte order), tuples as lists: what ``canonical_bytes`` packs.
+
+    Built with an explicit stack, not by recursion, and refused beyond
     ``bounds.MAX_DEPTH`` levels: whatever a sender nests, checking its HMAC costs time
     linear in its size and never a RecursionError."""
     body = {k: v for k, v in msg.items() if k != FIELD}
-    packer = msgpack.Packer(use_bin_type=True, autoreset=False)
-    stack: list[tuple[object, int]] = [(body, 0)]
-    try:
-        while stack:
-            v, depth = stack.pop()
-            if isinstance(v, dict):
-                if depth >= MAX_DEPTH:
-                    raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
-                for k in v:
-                    if not isinstance(k, str):
-                        raise CanonicalError(f"map key {k!r:.40} is not a string")
-                packer.pack_map_header(len(v))
-                for k in sorted(v, key=lambda s: s.encode("utf-8"), reverse=True):
-                    stack.append((v[k], depth + 1))
-                    stack.append((k, depth + 1))  # popped first: the key, then its value
-            elif isinstance(v, list | tuple):
-                if depth >= MAX_DEPTH:
-                    raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
-                packer.pack_array_header(len(v))
-                stack.extend((x, depth + 1) for x in reversed(v))
-            elif v is None or isinstance(v, bool | int | float | str | bytes):
-                packer.pack(v)
+    root: list = [None]
+    stack: list[tuple[object, object, object, int]] = [(body, root, 0, 0)]
+    while stack:
+        v, parent, slot, depth = stack.pop()
+        if depth >= MAX_DEPTH:
+            raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
+        if isinstance(v, dict):
+            for k in v:
+                if type(k) is not str:
+                    raise CanonicalError(f"map key {k!r:.40} is not a string")
+            out: dict | list = {}
+            items = [(k, v[k]) for k in sorted(v)]
+        else:
+            out = [None] * len(v)
+            items = enumerate(v)
+        parent[slot] = out
+        for k, x in items:
+            t = type(x)
+            if t in _SCALARS:
+                out[k] = x
+            elif t is dict or t is list or t is tuple:
+                out[k] = None  # the key's place in a map's order, filled when popped
+                stack.append((x, out, k, depth + 1))
+            elif isinstance(x, bool | int | float | str | bytes):  # a subclass (numpy's float64)
+                out[k] = x
             else:
-                raise CanonicalError(f"no canonical msgpack for a {type(v).__name__}")
-    except CanonicalError:
-        raise
+                raise CanonicalError(f"no canonical msgpack for a {t.__name__}")
+    return root[0]
+
+
+def canonical_bytes(msg: dict) -> bytes:
+    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``
+    (msgpack's C packer, on a value at most ``MAX_DEPTH`` deep)."""
+    try:
+        return msgpack.packb(canonical_value(msg), use_bin_type=True)
     except (OverflowError, ValueError) as e:  # an int beyond 64 bits, a lone surrogate
+        if isinstance(e, CanonicalError):
+            raise
         raise CanonicalError(str(e)) from None
-    return packer.bytes()
 
 
 def signature(msg: dict, key: bytes) -> str:

@@ -370,6 +370,18 @@ class BeliefMap:
     def __len__(self) -> int:
         return len(self.beliefs)
 
+    def retains(self, stall_id: str, t: float) -> bool:
+        """Whether an observation of the stall at ``t`` can still be fused exactly: the
+        stall keeps every observation it ever had (then a late one is put in its place
+        and the belief replayed from the prior), or ``t`` is not before the oldest one it
+        keeps. Before that, the observations it has forgotten would be missing from the
+        replay: the belief would be rebuilt from less than it knows."""
+        b = self.beliefs.get(stall_id)
+        hist = self.history.get(stall_id)
+        if b is None or not hist or b.observations <= len(hist):
+            return True
+        return t >= hist[0][0]
+
     def clear(self) -> None:
         """Forgets everything (before the state is put back from storage)."""
         for d in (self.beliefs, self.history, self.likelihoods, self.keys, self.messages):

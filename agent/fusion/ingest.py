@@ -6,6 +6,11 @@ Every message, whatever carried it, goes through ``Ingestor.submit`` and gets on
   6: schema, vehicle_id, seq, segment times, stall judgements) — the reason is counted too;
 - ``unknown_vehicle``: its vehicle_id has no key in the key file;
 - ``forged``: no ``hmac`` or a wrong one (``agent.fusion.auth``);
+- ``stale``: genuine but too old to be fused: its segment ended more than ``max_age_s``
+  before the clock (a message dated 1970), or before what the map still keeps of one of
+  its stalls (``BeliefMap.retains``: fusing it would rebuild the stall's belief from less
+  than the map knows). A late message within that window is fused in its place in time:
+  it never overwrites a newer belief (``BeliefMap.observe``);
 - ``replayed``: a report with this (vehicle_id, seq) is stored already (seq counts up per
   vehicle and never repeats, interfaces.md section 6, so a second one is a replay, or the
   same message once over the air and once from the spool);
@@ -43,7 +48,7 @@ from agent.fusion.store import FusionStore
 from agent.messages import validate_message
 
 MAX_DATAGRAM = 65536
-KINDS = ("accepted", "malformed", "unknown_vehicle", "forged", "replayed")
+KINDS = ("accepted", "malformed", "unknown_vehicle", "forged", "replayed", "stale")
 # Sources whose records are durable (a file, a broker's queue): a record that cannot be
 # processed is kept in the quarantine table, or it would come back at every start.
 DURABLE_SOURCES = frozenset(("spool", "mqtt"))
@@ -55,9 +60,9 @@ QUARANTINE_BYTES = 65536  # what is kept of a damaged spool file's rest
 # ---------------------------------------------------------------------- validation
 
 
-def validate(msg) -> str | None:
+def validate(msg, tree_checked: bool = False) -> str | None:
     """None for a well-formed occupancy message, else why not (``agent.messages``)."""
-    return validate_message(msg)
+    return validate_message(msg, tree_checked)
 
 
 def decode_datagram(data: bytes) -> tuple[object, str | None]:
@@ -89,6 +94,8 @@ class Ingestor:
     map may be older than the vehicles') and counted as "stall not in map".
     ``max_future_s``: a segment ending further than this ahead of ``clock()`` is malformed
     (a vehicle with a broken clock would otherwise pin the beliefs in the future).
+    ``max_age_s``: a segment ending longer than this before ``clock()`` is stale (None:
+    no age limit, for replays of old trips and simulations on their own clock).
     """
 
     def __init__(
@@ -99,6 +106,7 @@ class Ingestor:
         stall_ids: set[str] | None = None,
         clock: Callable[[], float] = time.time,
         max_future_s: float | None = 600.0,
+        max_age_s: float | None = None,
     ):
         self.store = store
         self.keys = keys
@@ -107,6 +115,7 @@ class Ingestor:
         self.stall_ids = stall_ids
         self.clock = clock
         self.max_future_s = max_future_s
+        self.max_age_s = max_age_s
         self.session: Counter[str] = Counter()  # this process's verdicts (committed or not)
         self.failures = 0  # messages whose processing raised (isolated, quarantined)
         self.last_failure: str | None = None
@@ -197,7 +206,7 @@ class Ingestor:
         if decode_error is None:
             msg, decode_error = decode_datagram(data)
         if decode_error is None:
-            decode_error = validate(msg)
+            decode_error = validate(msg, tree_checked=True)
         if decode_error is not None:
             if source in DURABLE_SOURCES:
                 self.quarantine(source, decode_error, data)
@@ -214,23 +223,37 @@ class Ingestor:
             return self.reject("forged", "not signed", vid, seq)
         if not auth.verify(msg, key):
             return self.reject("forged", "bad hmac", vid, seq)
+        if self.max_age_s is not None and t_end < self.clock() - self.max_age_s:
+            return self.reject("stale", "older than the age limit", vid, seq)
+        if not all(self.beliefs.retains(s["id"], t_end) for s in msg["stalls"]):
+            return self.reject("stale", "older than the map keeps of its stalls", vid, seq)
         stalls = msg["stalls"]
         if not self.store.insert_report(
             vid, seq, self.clock(), float(seg["t_start"]), t_end, source, len(stalls), data
         ):
             return self.reject("replayed", self._replay_reason(msg), vid, seq)
-        obs, rows = [], []
+        # A late message (older than a stall's newest observation) is fused in its place in
+        # time; the stall's last judgement and vehicle stay the newest message's.
+        newest = {s["id"]: self.beliefs.belief(s["id"]).t for s in stalls}
+        obs, rows, late = [], [], []
         for s, f in zip(stalls, self.beliefs.fuse_message(msg), strict=True):
             b = f.belief
             obs.append(
                 (f.stall_id, t_end, int(s["occupied"]), s.get("p_occupied"), vid, seq)
                 + (f.l_occ, f.l_free, f.weight)
             )
-            rows.append(
-                (f.stall_id, b.p_occupied, b.t, b.observations, int(s["occupied"]), vid, seq)
-            )
+            t_before = newest[f.stall_id]
+            if t_before is not None and t_end < t_before:
+                late.append((b.p_occupied, b.t, b.observations, f.stall_id))
+            else:
+                rows.append(
+                    (f.stall_id, b.p_occupied, b.t, b.observations, int(s["occupied"]), vid, seq)
+                )
         self.store.insert_observations(obs)
         self.store.put_beliefs(rows)
+        if late:
+            self.store.revise_beliefs(late)
+            self.store.bump("late", 1)
         revs = self.beliefs.take_revisions()
         if revs:
             # Earlier messages weighed again: their observations and their stalls' beliefs.
@@ -284,13 +307,26 @@ def _unix_address(text: str) -> str | bytes:
     return spec
 
 
-class DatagramSource:
-    """A bound datagram socket, read without blocking."""
+# Linux's values (the socket module names neither).
+SO_RXQ_OVFL = 40  # each datagram carries the socket's count of datagrams dropped so far
+SO_RCVBUFFORCE = 33  # SO_RCVBUF beyond net.core.rmem_max, with CAP_NET_ADMIN
+# The receive queue: a fleet's spools flushed at once must wait there, not be dropped.
+# 16 MiB holds ~16,000 messages of 1 KB (the kernel counts twice the payload).
+DEFAULT_RCVBUF = 16 << 20
+_OVFL_SPACE = socket.CMSG_SPACE(4)
 
-    def __init__(self, kind: str, spec: str, rcvbuf: int = 4 << 20):
+
+class DatagramSource:
+    """A bound datagram socket, read without blocking. ``rcvbuf_bytes`` is the receive
+    queue the kernel granted (``net.core.rmem_max`` caps what an unprivileged process
+    gets); ``dropped`` the datagrams the kernel dropped because it was full (SO_RXQ_OVFL:
+    the count rides along with each datagram read, so it is known at the next one)."""
+
+    def __init__(self, kind: str, spec: str, rcvbuf: int = DEFAULT_RCVBUF):
         self.kind = kind
         self.spec = spec
         self.received = 0
+        self.dropped = 0
         self._path: str | None = None
         if kind == "udp":
             family, addr = parse_udp_address(spec)
@@ -306,15 +342,24 @@ class DatagramSource:
         else:
             raise ValueError(f"unknown datagram source kind {kind!r}")
         try:
+            self.rcvbuf_bytes = _size_rcvbuf(sock, rcvbuf)
             with contextlib.suppress(OSError):
-                # Bursts (a fleet's spools flushed at once) must not overflow the queue.
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             sock.bind(addr)
             sock.setblocking(False)
         except OSError as e:
             sock.close()
             raise InputError(spec, f"cannot bind the {kind} socket: {e.strerror}") from None
         self.sock = sock
+
+    def update_drops(self) -> int:
+        """The drops counted so far, the kernel asked again (a UDP socket's count is in
+        /proc at once; SO_RXQ_OVFL's arrives with the next datagram)."""
+        if self.kind == "udp":
+            n = _proc_drops(self.sock)
+            if n is not None:
+                self.dropped = max(self.dropped, n)
+        return self.dropped
 
     @property
     def address(self) -> str:
@@ -335,11 +380,14 @@ class DatagramSource:
         out = []
         for _ in range(max_n):
             try:
-                data, _, flags, _ = self.sock.recvmsg(MAX_DATAGRAM)
+                data, anc, flags, _ = self.sock.recvmsg(MAX_DATAGRAM, _OVFL_SPACE)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break  # ECONNREFUSED from an ICMP error on a UDP socket: nothing to read
+            for level, typ, value in anc:
+                if level == socket.SOL_SOCKET and typ == SO_RXQ_OVFL and len(value) >= 4:
+                    self.dropped = max(self.dropped, int.from_bytes(value[:4], "little"))
             out.append((data, bool(flags & socket.MSG_TRUNC)))
         self.received += len(out)
         return out
@@ -349,6 +397,38 @@ class DatagramSource:
         if self._path is not None:
             with contextlib.suppress(OSError):
                 os.unlink(self._path)
+
+
+def _proc_drops(sock: socket.socket) -> int | None:
+    """The kernel's count of datagrams dropped at this UDP socket (/proc/net/udp's
+    ``drops``, found by the socket's inode), or None where there is no such file."""
+    try:
+        inode = str(os.fstat(sock.fileno()).st_ino)
+    except OSError:
+        return None
+    for name in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(name) as f:
+                next(f, None)
+                for line in f:
+                    parts = line.split()
+                    if len(parts) >= 13 and parts[9] == inode:
+                        return int(parts[12])
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def _size_rcvbuf(sock: socket.socket, want: int) -> int:
+    """Asks for a receive queue of ``want`` bytes (beyond rmem_max where the process may)
+    and returns what the kernel granted (it doubles the value for its bookkeeping)."""
+    for opt in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, want)
+            break
+        except OSError:
+            continue
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 # ---------------------------------------------------------------------- spool files

@@ -32,7 +32,7 @@ from agent.fusion import auth
 from agent.fusion.belief import BeliefMap, StallModel
 from agent.fusion.calibration import Calibration
 from agent.fusion.geojson import build_geojson, dumps, write_geojson
-from agent.fusion.ingest import DatagramSource, Ingestor, SpoolReader
+from agent.fusion.ingest import DEFAULT_RCVBUF, KINDS, DatagramSource, Ingestor, SpoolReader
 from agent.fusion.store import FusionStore, open_reader, read_beliefs, read_counters
 
 
@@ -55,6 +55,8 @@ class ServiceConfig:
     spool_settle_s: float = 60.0
     batch: int = 256
     max_future_s: float | None = 600.0
+    max_age_s: float | None = 7 * 86400.0  # a week: a car's spool synced after a weekend
+    rcvbuf_bytes: int = DEFAULT_RCVBUF  # each datagram socket's receive queue, asked for
     map_time: str = "now"  # "now": wall clock; "latest": the newest observation's time
     clock: Callable[[], float] = time.time
 
@@ -92,12 +94,20 @@ class FusionService:
                 stall_ids,
                 clock=cfg.clock,
                 max_future_s=cfg.max_future_s,
+                max_age_s=cfg.max_age_s,
             )
             self.restored = self.ingestor.restore()
             self._latest_t = max((b.t for b in self.beliefs.beliefs.values() if b.t), default=None)
             self.spool = SpoolReader(cfg.spool, settle_s=cfg.spool_settle_s, batch=cfg.batch)
             for spec in cfg.udp:
-                self.sources.append(self._source("udp", spec))
+                src = self._source("udp", spec)
+                self.sources.append(src)
+                if src.rcvbuf_bytes < cfg.rcvbuf_bytes:
+                    self.log(
+                        f"udp {src.address}: the kernel granted a receive queue of "
+                        f"{src.rcvbuf_bytes} bytes (asked {cfg.rcvbuf_bytes}): bursts beyond it "
+                        "are dropped (counted in /stats); raise net.core.rmem_max"
+                    )
             for spec in cfg.unix:
                 self.sources.append(self._source("unix", spec))
             for i, url in enumerate(cfg.mqtt):
@@ -122,7 +132,7 @@ class FusionService:
 
     def _source(self, kind: str, spec: str) -> DatagramSource:
         try:
-            return DatagramSource(kind, spec)
+            return DatagramSource(kind, spec, rcvbuf=self.cfg.rcvbuf_bytes)
         except ValueError as e:
             raise InputError(spec, str(e)) from None
 
@@ -181,10 +191,7 @@ class FusionService:
             stalls = int(conn.execute("SELECT COUNT(*) FROM beliefs").fetchone()[0])
         finally:
             conn.close()
-        kinds = {
-            k: counters.get(k, 0)
-            for k in ("accepted", "malformed", "unknown_vehicle", "forged", "replayed")
-        }
+        kinds = {k: counters.get(k, 0) for k in KINDS}
         reasons = {k: v for k, v in sorted(counters.items()) if ": " in k}
         return {
             **kinds,
@@ -197,6 +204,17 @@ class FusionService:
             "quarantined": counters.get("quarantined", 0),
             "unprocessable": self.ingestor.failures,
             "sources": {s.kind + ":" + s.address: s.received for s in self.sources},
+            # Datagrams the kernel dropped (receive queue full) and the queue it granted.
+            "dropped": {
+                s.kind + ":" + s.address: s.update_drops()
+                for s in self.sources
+                if hasattr(s, "update_drops")
+            },
+            "rcvbuf_bytes": {
+                s.kind + ":" + s.address: s.rcvbuf_bytes
+                for s in self.sources
+                if hasattr(s, "rcvbuf_bytes")
+            },
             "spool_dirs": [str(d) for d in self.cfg.spool],
             "uptime_s": round(time.time() - self.started, 1),
         }
