@@ -246,6 +246,7 @@ def test_sigkill_and_restart_keep_every_accepted_report(env, stall_ids):
     import sqlite3
 
     conn = sqlite3.connect(tmp / "fusion.sqlite")
+    assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     rows = conn.execute("SELECT vehicle_id, seq, body FROM reports").fetchall()
     conn.close()
     stored = {(v, s): body for v, s, body in rows}

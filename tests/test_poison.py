@@ -357,3 +357,100 @@ def test_a_message_whose_processing_fails_is_rolled_back_alone(tmp_path):
     assert fresh.beliefs == ing.beliefs.beliefs
     assert fresh.beliefs["A-001"].observations == 9
     store.close()
+
+
+# ------------------------------------------------------------------ kills with poison
+
+
+def _get(info: dict, path: str) -> dict:
+    import urllib.request
+
+    with urllib.request.urlopen(info["http"] + path, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def test_sigkill_mid_burst_with_poison_loses_nothing_acknowledged(env):
+    """A burst of valid messages with poison datagrams among them (UDP and Unix) and
+    poison records in the spool; SIGKILL while it is still arriving; a restart. Every
+    report counted before the kill is stored, the database is intact, the poison is
+    counted once and quarantined, and the restarted service takes more poison and lives."""
+    tmp, keys = env
+    spool = tmp / "spool" / "probe-02"
+    spool.mkdir()
+    now = time.time()
+    records = b"".join(
+        signed(keys, "probe-02", seq, now - 500 + seq) + (POISON_RECORD if seq % 4 == 0 else b"")
+        for seq in range(1, 21)
+    )
+    (spool / "spool-000000000001.msgpack").write_bytes(records + poison_datagram("probe-02"))
+    unix = tmp / "fuse.sock"
+    args = ("--udp", "127.0.0.1:0", "--unix", str(unix), "--spool", str(tmp / "spool"))
+    args += ("--spool-interval", "0.1", "--http", "127.0.0.1:0")
+    proc = _service(tmp, *args)
+    sent = []
+    try:
+        info = _ready(proc)
+        host, port = info["udp"][0].rsplit(":", 1)
+        with (
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp,
+            socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as ux,
+        ):
+            for seq in range(1, 401):
+                data = signed(keys, "probe-01", seq, now - 450 + seq)
+                sent.append(data)
+                if seq % 2:
+                    udp.sendto(data, (host, int(port)))
+                else:
+                    ux.sendto(data, str(unix))  # blocks while the queue is full: none lost
+                if seq % 50 == 25:
+                    udp.sendto(poison_datagram(), (host, int(port)))
+                elif seq % 50 == 0:
+                    ux.sendto(poison_datagram(), str(unix))
+                if seq == 300:
+                    mid = _get(info, "stats")  # what it has acknowledged, mid-burst
+        proc.kill()  # SIGKILL: the burst's tail may still be queued, unread
+        proc.wait(20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+    conn = sqlite3.connect(tmp / "fusion.sqlite")
+    assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    stored = {(v, s) for v, s in conn.execute("SELECT vehicle_id, seq FROM reports")}
+    conn.close()
+    assert len(stored) >= mid["reports_stored"] == mid["accepted"] > 0  # counted iff stored
+    assert mid["malformed"] >= 1
+    proc = _service(tmp, *args)
+    try:
+        info = _ready(proc)
+        after = _get(info, "stats")
+        assert after["accepted"] == after["reports_stored"] >= mid["accepted"]
+        assert after["accepted"] == len(stored)
+        spool_poison = after["reasons"].get("malformed: not msgpack", 0)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as ux:
+            ux.sendto(poison_datagram(), str(unix))
+            ux.sendto(POISON_RECORD, str(unix))
+            ux.sendto(signed(keys, "probe-01", 1000, now - 5), str(unix))
+        st = after
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and st["accepted"] < after["accepted"] + 1:
+            st = _get(info, "stats")
+            time.sleep(0.05)
+        assert st["accepted"] == after["accepted"] + 1
+        assert st["malformed"] == after["malformed"] + 2
+        assert proc.poll() is None
+        # The spool was not read again: its poison counted once, before or after the kill.
+        assert st["reasons"].get("malformed: not msgpack", 0) == spool_poison + 1
+        proc.terminate()
+        assert proc.wait(20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+    conn = sqlite3.connect(tmp / "fusion.sqlite")
+    assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    spool_rows = conn.execute("SELECT COUNT(*) FROM quarantine WHERE source = 'spool'").fetchone()
+    conn.close()
+    assert spool_rows[0] == 6  # five map-keyed records and the deep one, once each

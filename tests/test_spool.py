@@ -10,6 +10,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from agent.errors import InputError, SkipCounter
@@ -91,6 +92,46 @@ def test_kill_9_loses_nothing_reported_written(tmp_path):
     after = spool_files(spool_dir)
     assert after[:-1] == before and after[-1].name == f"spool-{len(got) + 1:012d}.msgpack"
     assert _seqs(spool_dir) == list(range(1, len(got) + 2))
+
+
+def test_kill_9_mid_write_with_damaged_records_in_the_spool(tmp_path):
+    """issue 16: the spool a killed writer leaves, with damaged records (a map whose key is
+    a map; nesting 500 deep) in an older file: every reported message is read, the damaged
+    ones are counted and skipped, and the seq floor is right."""
+    spool_dir = tmp_path / "spool"
+    spool_dir.mkdir()
+    deep: list = []
+    for _ in range(500):
+        deep = [deep]
+    old = spool_dir / "spool-000000000000.msgpack"
+    old.write_bytes(bytes.fromhex("8181a1610102") + msgpack.packb({"seq": 0, "gaps": deep}))
+    child = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(spool_dir)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    reported = []
+    deadline = time.monotonic() + 20
+    try:
+        while len(reported) < 200 and time.monotonic() < deadline:
+            line = child.stdout.readline()
+            if not line:
+                break
+            reported.append(int(line))
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(10)
+        reported += [int(x) for x in child.stdout.read().split()]
+        child.stdout.close()
+    assert len(reported) >= 200, "the writer did not get going"
+    skips = SkipCounter()
+    got = [m["seq"] for m in read_spool(spool_dir, skips)]
+    assert set(reported) <= set(got)
+    assert got == list(range(1, len(got) + 1))
+    assert skips.counts["spool damaged record"] == 2
+    assert last_spooled_seq(spool_dir) == got[-1]
 
 
 def _fill(directory, seqs, **kw) -> None:
