@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.can_frames import FrameBatch
-from agent.errors import SkipCounter
+from agent.errors import InputError, SkipCounter
 from agent.geo.clock import ClockSync
 from agent.geo.pose import PoseTrack
 from agent.geo.projection import UtmProjection
@@ -64,7 +64,12 @@ class FrontEnd:
         segmenter_params: SegmenterParams | None = None,
     ):
         self.vehicle = vehicle
-        self.profile = load_profile(vehicle.radar, [s.id for s in vehicle.sensors])
+        try:
+            self.profile = load_profile(vehicle.radar, [s.id for s in vehicle.sensors])
+        except InputError as e:
+            if e.path is not None or vehicle.source is None:
+                raise
+            raise InputError(vehicle.source, e.message, e.line) from None  # name the file
         self.decoder = RadarDecoder(self.profile)
         self.nmea = NmeaParser()
         self.clock = ClockSync()

@@ -42,6 +42,7 @@ class VehicleConfig:
     antenna_y_m: float
     radar: RadarProfileConfig
     sensors: tuple[SensorMount, ...]
+    source: str | None = None  # the file it was read from, for error messages
 
     def sensor(self, sensor_id: int) -> SensorMount | None:
         for s in self.sensors:
@@ -119,6 +120,7 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
         antenna_y_m=_num(path, gps, "antenna_y", 0.0),
         radar=profile,
         sensors=tuple(sensors),
+        source=str(path),
     )
 
 

@@ -365,3 +365,18 @@ def test_vehicle_limits(sensors, says):
     with pytest.raises(InputError) as e:
         parse_vehicle(f"[vehicle]\nid = 'v'\n[radar]\n{sensors}", "v.toml")
     assert says in str(e.value) and "v.toml" in str(e.value)
+
+
+def test_radar_profile_errors_name_the_vehicle_file(tmp_path):
+    """The profile's checks (agent.radar.profile) know no file; the front end names it."""
+    from agent.pipeline import FrontEnd
+    from agent.vehicle import load_vehicle
+
+    path = tmp_path / "v.toml"
+    path.write_text(
+        "[vehicle]\nid = 'v'\n[radar]\nprofile = 'conti-ars-srr'\ncycle_timeout_s = -1\n"
+        "[[radar.sensors]]\nid = 0\n"
+    )
+    with pytest.raises(InputError) as e:
+        FrontEnd(load_vehicle(path))
+    assert str(e.value).startswith(f"{path}: ") and "cycle_timeout_s" in str(e.value)
