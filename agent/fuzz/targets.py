@@ -269,14 +269,27 @@ def check_gpsd(lines: list[bytes]) -> None:
 
 
 def check_vehicle(text: bytes) -> None:
+    from unittest import mock
+
     from agent.radar.profile import load_profile
     from agent.vehicle import RadarProfileConfig, parse_vehicle
 
+    _shipped_dbc(None)  # parsed before the patch below
     v = parse_vehicle(text.decode("utf-8", "replace"), "vehicle.toml")
     # The profile's options come from the vehicle file; its DBC path would read any file:
-    # the shipped DBC stands in.
+    # the shipped DBC stands in, parsed once (cantools takes 0.2 s a DBC).
     cfg = RadarProfileConfig(v.radar.name, None, v.radar.options)
-    load_profile(cfg, [s.id for s in v.sensors])
+    with mock.patch("agent.radar.profile.load_dbc", _shipped_dbc):
+        load_profile(cfg, [s.id for s in v.sensors])
+
+
+def _shipped_dbc(path):
+    if "dbc" not in _CAR:
+        from agent.radar.profile import default_dbc_path
+        from agent.radar.profile import load_dbc as real  # called before the patch
+
+        _CAR["dbc"] = real(default_dbc_path())
+    return _CAR["dbc"]
 
 
 def check_config(text: bytes) -> None:
