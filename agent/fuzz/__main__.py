@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target", action="append", default=[], help="only this target (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="the seed (the same seed, the same run)")
     p.add_argument("--timeout-s", type=float, default=30.0, help="per input (default 30)")
+    p.add_argument("--minutes", type=float, help="at most this long a target (then the next one)")
     p.add_argument("--memory-mb", type=int, default=3072, help="address-space limit")
     p.add_argument("--no-shrink", action="store_true", help="report defects unshrunk (faster)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
             timeout_s=args.timeout_s,
             shrink=not args.no_shrink,
             progress=progress,
+            seconds=None if args.minutes is None else 60.0 * args.minutes,
+            round_size=500,
         )
         results.append(r)
         for d in r.defects:

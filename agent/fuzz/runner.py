@@ -64,9 +64,11 @@ def fuzz(
     shrink: bool = True,
     progress: Callable[[Result], None] | None = None,
     max_defects: int = 5,
+    seconds: float | None = None,
 ) -> Result:
     """Feeds ``target`` about ``inputs`` inputs (drawn in rounds of ``round_size``, each
-    round from seed ``seed + round``). Deterministic for a given seed and code."""
+    round from its own seed, derived from ``seed``), or fewer if ``seconds`` run out
+    first (checked between rounds). Deterministic for a given seed and code."""
     res = Result(target.name)
     strategy = target.strategy()
     failing: list[tuple[object, BaseException]] = []
@@ -87,6 +89,8 @@ def fuzz(
     for rnd in itertools.count():
         left = inputs - res.inputs
         if left <= 0 or len(res.defects) >= max_defects:
+            break
+        if seconds is not None and time.monotonic() - start > seconds:
             break
         test = settings(
             max_examples=min(round_size, left),
