@@ -15,7 +15,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("transport", ["unix", "mqtt"])
+@pytest.mark.parametrize("transport", ["unix", "mqtt", "udp"])
 def test_the_load_benchmark_loses_nothing(transport):
     if transport == "mqtt" and not (
         shutil.which("mosquitto") or Path("/usr/sbin/mosquitto").exists()
@@ -33,4 +33,4 @@ def test_the_load_benchmark_loses_nothing(transport):
     assert p.returncode == 0, p.stdout + p.stderr[-2000:]
     rows = [ln.split() for ln in p.stdout.splitlines() if ln.startswith(("fuse", transport))]
     assert len(rows) == 3, p.stdout  # the transport alone, flat out, paced
-    assert "lost: none" in p.stdout
+    assert "lost: none uncounted" in p.stdout

@@ -1,5 +1,6 @@
 """The fusion service under load: messages/s and latency to the map, over the Unix datagram
-socket and MQTT (QoS 1), against the transport alone in the same run.
+socket and MQTT (QoS 1), and UDP (where the kernel drops what its queue cannot hold: the
+service counts it), against the transport alone in the same run.
 
 ``python -m agent.bench.fusion_load`` starts ``parkagent fuse`` as a process (and, for
 MQTT, a Mosquitto broker of its own), signs messages of ``--vehicles`` vehicles (each
@@ -57,6 +58,7 @@ class Run:
     accepted: int
     seconds: float
     latencies_s: np.ndarray | None = None
+    counted_drops: int = 0  # of the lost: those the service counted as dropped (UDP)
 
     @property
     def rate(self) -> float:
@@ -135,6 +137,12 @@ class Service:
         row = conn.execute("SELECT n FROM counters WHERE name = 'accepted'").fetchone()
         return int(row[0]) if row else 0
 
+    def stats(self) -> dict:
+        import urllib.request
+
+        with urllib.request.urlopen(self.info["http"] + "stats", timeout=10) as r:
+            return json.loads(r.read())
+
     def reader(self) -> sqlite3.Connection:
         return sqlite3.connect(self.db.resolve().as_uri() + "?mode=ro", uri=True)
 
@@ -187,6 +195,22 @@ class UnixSender:
 
     def send(self, data: bytes) -> None:
         self.sock.send(data)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class UdpSender:
+    def __init__(self, addr: str):
+        host, port = addr.rsplit(":", 1)
+        self.addr = (host, int(port))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.addr)  # no back pressure: a full queue drops
 
     def flush(self) -> None:
         pass
@@ -255,21 +279,23 @@ def baseline(transport: str, msgs: list[bytes], work: Path, broker: Broker | Non
     n = len(msgs)
     got = threading.Event()
     count = [0]
-    if transport == "unix":
+    if transport in ("unix", "udp"):
+        from agent.fusion.ingest import DatagramSource
+
         path = str(work / "count.sock")
         with contextlib.suppress(FileNotFoundError):
             os.unlink(path)
-        rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        rx.bind(path)
+        rx = DatagramSource(transport, path if transport == "unix" else "127.0.0.1:0")
 
         def loop() -> None:
-            while count[0] < n:
-                rx.recv(1 << 16)
-                count[0] += 1
+            while count[0] + rx.update_drops() < n:
+                r, _, _ = select.select([rx.sock], [], [], 0.5)
+                if r:
+                    count[0] += len(rx.recv_batch(256))
             got.set()
 
         threading.Thread(target=loop, daemon=True).start()
-        tx = UnixSender(path)
+        tx = UnixSender(path) if transport == "unix" else UdpSender(rx.address)
     else:
         import paho.mqtt.client as mqtt
 
@@ -299,7 +325,7 @@ def baseline(transport: str, msgs: list[bytes], work: Path, broker: Broker | Non
     got.wait(600)
     dt = time.monotonic() - t0
     tx.close()
-    if transport == "unix":
+    if transport in ("unix", "udp"):
         rx.close()
     else:
         sub.loop_stop()
@@ -317,13 +343,18 @@ def fuse_run(
 ) -> Run:
     """The service fed ``msgs``: as fast as the transport takes them (rate None), or at
     ``rate`` messages/s with each message's latency to the map."""
+    http = ["--http", "127.0.0.1:0"]
     if transport == "unix":
         sock = str(work / "fuse.sock")
-        svc = Service(work, keys, ["--unix", sock])
+        svc = Service(work, keys, ["--unix", sock, *http])
+        tx = UnixSender(sock)
+    elif transport == "udp":
+        svc = Service(work, keys, ["--udp", "127.0.0.1:0", *http])
+        tx = UdpSender(svc.info["udp"][0])
     else:
-        svc = Service(work, keys, ["--mqtt", broker.url, "--mqtt-client-id", "bench-fuse"])
+        svc = Service(work, keys, ["--mqtt", broker.url, "--mqtt-client-id", "bench-fuse", *http])
+        tx = MqttSender(broker.url)
     try:
-        tx = UnixSender(sock) if transport == "unix" else MqttSender(broker.url)
         watch = Watcher(svc, len(msgs))
         watch.start()
         sent_at = np.zeros(len(msgs))
@@ -336,15 +367,18 @@ def fuse_run(
             sent_at[i] = time.monotonic()
             tx.send(d)
         tx.flush()
-        watch.done.wait(600)
+        # Every message accepted, or (UDP) the rest counted as dropped by the kernel.
+        while not watch.done.wait(0.2):
+            st = svc.stats()
+            if st["accepted"] + sum(st["dropped"].values()) >= len(msgs):
+                break
         tx.close()
-        conn = svc.reader()
-        accepted = svc.accepted(conn)
-        conn.close()
+        st = svc.stats()
+        accepted, dropped = st["accepted"], sum(st["dropped"].values())
         end = float(np.nanmax(watch.seen)) if np.isfinite(watch.seen).any() else time.monotonic()
         lat = watch.seen - sent_at if rate is not None else None
         label = f"fuse over {transport}" + (f" at {rate:.0f}/s" if rate else "")
-        return Run(label, len(msgs), accepted, end - t0, lat)
+        return Run(label, len(msgs), accepted, end - t0, lat, dropped)
     finally:
         svc.stop()
 
@@ -352,7 +386,7 @@ def fuse_run(
 def _row(r: Run, ref: Run | None) -> str:
     ratio = f"{r.rate / ref.rate:6.2f}x" if ref is not None and ref.rate > 0 else "      "
     lost = r.sent - r.accepted
-    s = f"{r.transport:26} {r.sent:7d} {r.rate:9.0f} {ratio} {lost:5d}"
+    s = f"{r.transport:26} {r.sent:7d} {r.rate:9.0f} {ratio} {lost:5d} {r.counted_drops:7d}"
     if r.latencies_s is not None:
         lat = r.latencies_s[np.isfinite(r.latencies_s)] * 1000.0
         if lat.size:
@@ -367,14 +401,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-vehicle", type=int, default=10, help="messages per vehicle")
     p.add_argument("--stalls", type=int, default=10, help="stall judgements per message")
     p.add_argument("--pool", type=int, default=2000, help="stalls in the city")
-    p.add_argument("--transport", choices=("unix", "mqtt", "both"), default="both")
+    p.add_argument("--transport", choices=("unix", "mqtt", "udp", "all"), default="all")
     p.add_argument("--rate", type=float, help="the pace of the latency run (default: half "
                    "the measured throughput)")  # fmt: skip
     p.add_argument("--quick", action="store_true", help="100 vehicles, 2 messages each")
     args = p.parse_args(argv)
     if args.quick:
         args.vehicles, args.per_vehicle = 100, 2
-    transports = ["unix", "mqtt"] if args.transport == "both" else [args.transport]
+    transports = ["unix", "mqtt", "udp"] if args.transport == "all" else [args.transport]
     keys, msgs = make_messages(args.vehicles, args.per_vehicle, args.stalls, args.pool)
     print(
         f"fusion load: {len(msgs)} messages from {len(keys)} vehicles, {args.stalls} stalls "
@@ -382,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.getloadavg()[0]:.1f}"
     )
     print(
-        f"{'run':26} {'msgs':>7} {'msg/s':>9} {'ratio':>7} {'lost':>5}   "
+        f"{'run':26} {'msgs':>7} {'msg/s':>9} {'ratio':>7} {'lost':>5} {'counted':>7}   "
         f"{'p50 ms':>7} {'p95 ms':>7} {'max ms':>7}"
     )
     worst = 0
@@ -398,11 +432,15 @@ def main(argv: list[str] | None = None) -> int:
                 rate = args.rate or max(10.0, 0.5 * full.rate)
                 paced = fuse_run(t, keys, msgs, work, broker, rate)
                 print(_row(paced, base), flush=True)
-                worst = max(worst, full.sent - full.accepted, paced.sent - paced.accepted)
+                for r in (full, paced):
+                    # Loss over the Unix socket or MQTT is a failure; over UDP, loss the
+                    # service did not count is.
+                    uncounted = r.sent - r.accepted - (r.counted_drops if t == "udp" else 0)
+                    worst = max(worst, uncounted)
         finally:
             if broker is not None:
                 broker.stop()
-    print("lost: none" if worst == 0 else f"lost: up to {worst} messages in a run")
+    print("lost: none uncounted" if worst == 0 else f"lost: up to {worst} uncounted in a run")
     return 0 if worst == 0 else 1
 
 
