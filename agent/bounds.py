@@ -50,9 +50,11 @@ R_TOO_DEEP = f"nested deeper than {MAX_DEPTH} levels"
 R_KEY_TYPE = "a map key is not a string"
 R_NOT_FINITE = "a number is not finite (NaN or infinity)"
 R_TYPE = "a value of a type messages do not carry"
+R_BIG_INT = "an integer beyond msgpack's 64 bits"
+_INT_MIN, _INT_MAX = -(2**63), 2**64 - 1
 
 
-_PLAIN = frozenset((type(None), bool, int, str, bytes))
+_PLAIN = frozenset((type(None), bool, str, bytes))
 
 
 def check_tree(value: object, max_depth: int = MAX_DEPTH, wire: bool = False) -> str | None:
@@ -78,6 +80,9 @@ def check_tree(value: object, max_depth: int = MAX_DEPTH, wire: bool = False) ->
                     stack.append((x, depth + 1))
                 elif not wire or tx in _PLAIN:
                     continue
+                elif tx is int:
+                    if not _INT_MIN <= x <= _INT_MAX:  # JSON's can be 4,300 digits long
+                        return R_BIG_INT
                 elif tx is float:
                     if not math.isfinite(x):
                         return R_NOT_FINITE
@@ -91,7 +96,9 @@ def check_tree(value: object, max_depth: int = MAX_DEPTH, wire: bool = False) ->
 def _wire_scalar(v: object) -> str | None:
     if isinstance(v, float):
         return None if math.isfinite(v) else R_NOT_FINITE
-    if v is None or isinstance(v, bool | int | str | bytes):
+    if isinstance(v, int) and not isinstance(v, bool):
+        return None if _INT_MIN <= v <= _INT_MAX else R_BIG_INT
+    if v is None or isinstance(v, bool | str | bytes):
         return None
     if isinstance(v, dict | list | tuple):
         return R_TYPE  # a subclass: not what a decoder builds

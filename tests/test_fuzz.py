@@ -90,3 +90,19 @@ def test_found_a_gz_log_whose_first_block_is_corrupt(tmp_path):
     for fast in (False, True):
         with pytest.raises(InputError, match="cannot read"):
             list(read_can_log(p, SkipCounter(), fast=fast))
+
+
+def test_found_a_json_message_with_a_400_digit_time():
+    """validate_message raised OverflowError (math.isfinite of a 400-digit integer): JSON
+    Lines carry integers of any size, msgpack only 64 bits."""
+    from agent.messages import iter_messages, validate_message
+
+    line = (
+        b'{"schema": "parkagent.occupancy/1", "vehicle_id": "probe-01", "seq": 1, '
+        b'"segment": {"t_start": 1' + b"0" * 400 + b', "t_end": 1715695230.0}, "stalls": []}\n'
+    )
+    s = SkipCounter()
+    assert list(iter_messages(line, "m.jsonl", s)) == []
+    assert s.counts["messages: damaged record"] == 1
+    msg = json.loads(line)
+    assert validate_message(msg) is not None  # a reason, not an exception

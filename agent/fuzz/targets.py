@@ -407,7 +407,12 @@ def _message_strategy():
         st.booleans(),
     )
     one = st.one_of(edited, fs.mutated([seeds.message_stream(1)], max_ops=4))
-    return st.lists(one, min_size=1, max_size=4).map(b"".join)
+    jsonl = st.lists(
+        st.builds(lambda e: _json(fs.apply_edits(seeds.message(), e)), fs.field_edits(_PATHS)),
+        min_size=1,
+        max_size=3,
+    ).map(lambda ls: b"\n".join(ls) + b"\n")  # JSON's numbers: any size, NaN
+    return st.one_of(st.lists(one, min_size=1, max_size=4).map(b"".join), jsonl)
 
 
 def _wire(msg: dict, resign: bool) -> bytes:
@@ -442,7 +447,7 @@ def check_messages(data: bytes) -> None:
     from agent.messages import iter_messages, validate_message
 
     truth = parse_truth(seeds.TRUTH_JSON)
-    for form in (data, _jsonl(data)):
+    for form in (data, _jsonl(data)) if data[:1] != b"{" else (data,):
         s = SkipCounter()
         msgs = list(iter_messages(form, "m", s))
         expect(all(isinstance(m, dict) for m in msgs), "a message that is not a map")
