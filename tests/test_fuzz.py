@@ -106,3 +106,18 @@ def test_found_a_json_message_with_a_400_digit_time():
     assert s.counts["messages: damaged record"] == 1
     msg = json.loads(line)
     assert validate_message(msg) is not None  # a reason, not an exception
+
+
+def test_found_a_long_candump_line_that_starts_blank(tmp_path):
+    """The numpy reader cut long lines to 65 bytes before looking at them, so a line of 65
+    spaces and then text was blank to it (an "empty file") and damaged to python-can's."""
+    from agent.io.canlog import read_can_log
+
+    p = tmp_path / "r.log"
+    p.write_bytes(b" " * 65 + b"1715695200.000000) can0 60A#03000010\n")
+    counts = []
+    for fast in (False, True):
+        s = SkipCounter()
+        assert list(read_can_log(p, s, fast=fast)) == []
+        counts.append(s.as_dict())
+    assert counts[0] == counts[1] == {"damaged candump line": 1}

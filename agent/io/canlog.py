@@ -553,6 +553,8 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
     nonws = ~ws
     last = np.where(nonws.any(1), W + 1 - np.argmax(nonws[:, ::-1], axis=1), 0)  # excl.
     blank = last == 0
+    for i in np.flatnonzero(blank & (u[:, W] != 0)).tolist():  # cut: the rest decides
+        blank[i] = not lines[i].strip(b" \t\r\0")
     ok = (u[:, W] == 0) & ~blank & (u[:, 0] == ord("("))
     # Field positions.
     close = np.argmax(u == ord(")"), axis=1)
