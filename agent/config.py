@@ -39,8 +39,12 @@ class AgentConfig:
 
 
 # section -> key -> (attribute, accepted types, check or None)
-def _positive(v) -> bool:
-    return v > 0
+def _rate(v) -> bool:
+    return 0 < v <= 100_000_000  # bit/s and baud: no bus or serial line is faster
+
+
+def _seconds(v) -> bool:
+    return 0 < v <= 86400.0  # finite, and less than a day (a float of 400 digits is not)
 
 
 def _port(v) -> bool:
@@ -58,15 +62,15 @@ _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
     "can": {
         "interface": ("can_interface", (str,), _nonempty),
         "channel": ("can_channel", (str,), _nonempty),
-        "bitrate": ("can_bitrate", (int,), _positive),
+        "bitrate": ("can_bitrate", (int,), _rate),
     },
     "gps": {
         "source": ("gps_source", (str,), lambda v: v in ("serial", "gpsd", "none")),
         "device": ("gps_device", (str,), _nonempty),
-        "baud": ("gps_baud", (int,), _positive),
+        "baud": ("gps_baud", (int,), _rate),
         "host": ("gpsd_host", (str,), _nonempty),
         "port": ("gpsd_port", (int,), _port),
-        "loss_s": ("gps_loss_s", (int, float), _positive),
+        "loss_s": ("gps_loss_s", (int, float), _seconds),
     },
     "auth": {"key_file": ("key_file", (str,), None)},
     "fusion": {
@@ -76,10 +80,10 @@ _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
 }
 _WANT = {
     "source": "serial, gpsd or none",
-    "bitrate": "a positive integer (bit/s)",
-    "baud": "a positive integer",
+    "bitrate": "a positive integer (bit/s, at most 100,000,000)",
+    "baud": "a positive integer (at most 100,000,000)",
     "port": "a port number 1..65535",
-    "loss_s": "a positive number of seconds",
+    "loss_s": "a positive number of seconds (at most a day)",
 }
 
 
@@ -135,7 +139,8 @@ def parse_config(doc: dict, path: str | Path) -> AgentConfig:
                 )
             if check is not None and not check(v):
                 raise InputError(
-                    path, f"[{section}] {key} must be {_WANT.get(key, 'non-empty')}, not {v!r}"
+                    path,
+                    f"[{section}] {key} must be {_WANT.get(key, 'non-empty')}, not {str(v)[:40]!r}",
                 )
             if attr in ("vehicle_file", "map_file", "key_file", "calibration_file"):
                 v = rel(v) if v else None

@@ -57,8 +57,12 @@ def _num(path: Path, table: dict, key: str, default: float | None = None) -> flo
             raise InputError(path, f"missing key '{key}'")
         return default
     v = table[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise InputError(path, f"'{key}' must be a number, not {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+    except OverflowError:  # an integer of hundreds of digits
+        ok = False
+    if not ok:
+        raise InputError(path, f"'{key}' must be a number, not {str(v)[:40]!r}")
     return float(v)
 
 

@@ -121,3 +121,28 @@ def test_found_a_long_candump_line_that_starts_blank(tmp_path):
         assert list(read_can_log(p, s, fast=fast)) == []
         counts.append(s.as_dict())
     assert counts[0] == counts[1] == {"damaged candump line": 1}
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[[radar.sensors]]\nid = 0\nx = 2" + "9" * 400 + "\n",
+        "[[radar.sensors]]\nid = 0\nfov_deg = " + "9" * 400 + "\n",
+    ],
+)
+def test_found_a_vehicle_file_with_a_400_digit_number(text):
+    """vehicle._num raised OverflowError (math.isfinite of a 400-digit integer)."""
+    from agent.vehicle import parse_vehicle
+
+    with pytest.raises(InputError, match="must be a number"):
+        parse_vehicle("[vehicle]\nid = 'v'\n" + text, "v.toml")
+
+
+def test_a_config_file_with_a_400_digit_number():
+    """float() of [gps] loss_s would have raised OverflowError (found with the vehicle's)."""
+    from agent.bounds import parse_toml
+    from agent.config import parse_config
+
+    for text in ("[gps]\nloss_s = " + "9" * 400, "[gps]\nbaud = " + "9" * 400):
+        with pytest.raises(InputError, match=r"a\.toml: \[gps\]"):
+            parse_config(parse_toml(text, "a.toml"), "a.toml")
