@@ -1,4 +1,4 @@
-"""Occupancy messages (interfaces.md section 6): building them, and reading and writing
+"""Occupancy messages (docs/formats.md §6 (messages)): building them, and reading and writing
 them as a msgpack stream or JSON Lines."""
 
 from __future__ import annotations
@@ -234,3 +234,81 @@ def validate_message(msg, tree_checked: bool = False) -> str | None:
     # NaN anywhere (an unchecked field too) is malformed: a reader that trusts one number
     # of a message would trust the others.
     return None if tree_checked else check_tree(msg, wire=True)
+
+
+def describe_document(doc) -> str:
+    """What a JSON document that is not an occupancy message most likely is, for an error
+    message ("a GeoJSON FeatureCollection (a stall map?)") rather than "not JSON"."""
+    if not isinstance(doc, dict):
+        return f"a JSON {type(doc).__name__}"
+    schema = doc.get("schema")
+    if doc.get("type") == "FeatureCollection":
+        if schema == "parkagent.fusedmap/1":
+            return "a fused map (GeoJSON from parkagent fuse)"
+        return "a GeoJSON FeatureCollection (a stall map?)"
+    if schema == "parkagent.calibration/1":
+        return "a calibration file (parkagent calibrate)"
+    if schema is None and isinstance(doc.get("stalls"), list):
+        return "ground truth (a truth.json)"
+    if isinstance(schema, str):
+        return f"a document of schema {schema!r}"
+    return "a JSON object without a 'schema'"
+
+
+def read_occupancy_messages(path: str | Path, skips: SkipCounter | None = None) -> list[dict]:
+    """``read_messages`` for a file a person named (``evaluate --messages``, ``plot``,
+    ``parkagent messages``): a file that holds no message, or holds something other than
+    occupancy messages (a stall map, a truth file), is an InputError that says what it
+    holds, with the line (JSON Lines) or the message's number (msgpack). With ``skips``,
+    damaged records and messages that do not validate are counted there and left out (a
+    damaged spool record must not stop an evaluation); without, damage is an InputError."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a directory, not a messages file") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror}") from None
+    want = f"not occupancy messages (JSON Lines or msgpack of schema {SCHEMA!r})"
+    if data.lstrip()[:1] in (b"{", b"["):
+        # One JSON document (a stall map, a truth file) that is not a message: said so,
+        # before its lines are read (and skipped, with ``skips``) as messages.
+        try:
+            doc = json.loads(data)
+        except (ValueError, RecursionError):  # JSON Lines (or not JSON): read below
+            doc = None
+        if doc is not None and not (isinstance(doc, dict) and doc.get("schema") == SCHEMA):
+            raise InputError(path, f"{describe_document(doc)}, {want}")
+    skipped_before = skips.total() if skips is not None else 0
+    try:
+        msgs = list(iter_messages(data, str(path), skips))
+    except InputError:
+        try:
+            doc = json.loads(data)
+        except (ValueError, UnicodeDecodeError):
+            raise  # neither JSON Lines nor one JSON document: the line-level error says where
+        raise InputError(path, f"{describe_document(doc)}, {want}") from None
+    if not msgs:
+        what = "empty" if not data.strip() else "holds no message"
+        raise InputError(path, f"{what}: no occupancy message to read")
+    jsonl = data.lstrip()[:1] == b"{"
+    lines = [i for i, ln in enumerate(data.splitlines(), 1) if ln.strip()] if jsonl else []
+    for i, msg in enumerate(msgs):
+        if msg.get("schema") != SCHEMA:
+            # (Line numbers only while no damaged line was left out before it.)
+            exact = skips is None or skips.total() == skipped_before
+            where = {"line": lines[i]} if jsonl and exact else {}
+            n = "" if jsonl else f"message {i + 1}: "
+            raise InputError(path, f"{n}{describe_document(msg)}, {want}", **where)
+    if skips is None:
+        return msgs
+    out = []
+    for i, msg in enumerate(msgs, 1):
+        why = validate_message(msg, tree_checked=True)
+        if why is None:
+            out.append(msg)
+        else:
+            skips.skip("messages: not a valid occupancy message", f"{path}: message {i} ({why})")
+    return out

@@ -1,4 +1,5 @@
-"""The vehicle file (interfaces.md section 4): who the car is and where its sensors sit."""
+"""The vehicle file (docs/formats.md §4 (vehicle file)): who the car is and where its sensors
+sit."""
 
 from __future__ import annotations
 
@@ -8,12 +9,35 @@ from pathlib import Path
 
 from agent.bounds import parse_toml
 from agent.errors import InputError, read_text_file
+from agent.io.tomlkeys import check_tables
 
 DEFAULT_PROFILE = "conti-ars-srr"
 # Sensor ids index lookup tables (agent.pipeline) and are a few bits in the radars' CAN
 # ids (0..7 on the ARS/SRR family): a byte is plenty, and 10**9 would be an 8 GB table.
 MAX_SENSOR_ID = 255
 MAX_SENSORS = 32  # a car carries 4-8 corner and side radars
+
+# The vehicle file's tables and their keys (docs/formats.md §4 (vehicle file)). A key not
+# listed is an error naming its line and the nearest known key (agent.io.tomlkeys), so a
+# typo is never silently ignored: a new key is one line here, and read in parse_vehicle.
+# [radar]'s keys besides these are its profile's options, checked by agent.radar.profile
+# against that profile's own list.
+VEHICLE_KEYS: dict[str, dict[str, str] | None] = {
+    "vehicle": {"id": "the vehicle's id, in every message"},
+    "gps": {
+        "antenna_x": "m forward of the reference point",
+        "antenna_y": "m to the left",
+    },
+    "radar": None,
+    "radar.sensors": {
+        "id": "the sensor id in the CAN ids",
+        "x": "m forward of the reference point",
+        "y": "m to the left",
+        "yaw_deg": "boresight, counter-clockwise from forward",
+        "fov_deg": "field of view",
+        "range_m": "range",
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -70,6 +94,7 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     path = Path(path)
     # tomllib's message ends with "(at line L, column C)": kept, it is the location.
     doc = parse_toml(text, path)
+    check_tables(doc, VEHICLE_KEYS, path, text)
     veh = doc.get("vehicle", {})
     gps = doc.get("gps", {})
     radar = doc.get("radar", {})

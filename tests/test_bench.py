@@ -16,7 +16,6 @@ from agent.bench.baseline import (
     SklearnMeanShift,
     baseline_params,
     replay_baseline,
-    sklearn_clustering,
     stall_states,
 )
 from agent.bench.proc import ChildSettings
@@ -38,17 +37,36 @@ def small_trip(tmp_path_factory):
 def test_quick_bench_prints_every_section(tmp_path, capsys):
     code = main(["bench", "--quick", "--work", str(tmp_path / "work")])
     out = capsys.readouterr().out
-    assert code in (0, 1), out  # 1: some target failed; 2 would be a broken measurement
-    for head in ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency"):
+    summary = out[out.index("Summary (") :].splitlines()[1:]
+    verdicts = [ln.split()[0] for ln in summary if ln.strip()]
+    assert verdicts and set(verdicts) <= {"PASS", "FAIL"}, summary
+    # the exit status says what the verdicts say: 0 all passed, 1 one failed (2 would be a
+    # measurement that could not be made)
+    assert code == (1 if "FAIL" in verdicts else 0), out
+    heads = ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency", "(e) The")
+    for head in heads:
         assert head in out
     # every target gets its verdict, in its section and again in the summary
-    for target in ("replay >= 100x real time, pilot", "peak memory of", "latency p95 <= 200 ms"):
+    for target in (
+        "replay >= 100x real time, pilot",
+        "peak memory of",
+        "latency p95 <= 200 ms",
+        "/free within 300 m of a 20,000-stall map",
+    ):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
         assert all(ln.split()[0] in ("PASS", "FAIL") for ln in lines), lines
-    # scikit-learn ran at the smallest size and found the same clustering as ours
+    # scikit-learn at the smallest size: the same clustering as ours where it finished
+    # within the quick run's 1 s cap; on a loaded machine it may not, and the row then
+    # says so and gives the estimate instead
     row = next(ln for ln in out.splitlines() if ln.strip().startswith("200 "))
-    assert "ARI 1.000" in row
+    if "> 1 s" in row:
+        assert "(~" in row and row.rstrip().endswith("-"), row
+    else:
+        assert "ARI 1.000" in row, row
+    # the resampled segment's row is labelled with its real size (5,000 points in --quick)
+    assert any(ln.strip().startswith("5k, pilot") for ln in out.splitlines()), out
+    assert not any(ln.strip().startswith("50k") for ln in out.splitlines())
     # the baseline's stall states on the pilot trip: compared, and the same as ours
     pilot = next(ln for ln in out.splitlines() if ln.strip().startswith("pilot (shipped)"))
     assert (
@@ -110,23 +128,31 @@ def test_frame_decoder_matches_the_agents_decoder(small_trip):
     assert np.allclose(a.prob_exist, b.prob_exist, equal_nan=True)
 
 
-def test_sklearn_clustering_is_swapped_in_and_restored():
+def test_the_baseline_clusters_with_scikit_learn_injected():
     import agent.detect.clustering as cl
-    import agent.detect.meanshift as ms
+    from agent.detect.occupancy import detect_segment
+    from agent.detect.synthetic import Row, six_srr_vehicle, stall_map, synth_segment
 
     before = cl.mean_shift
-    with sklearn_clustering() as fn:
-        assert isinstance(cl.mean_shift, SklearnMeanShift) and ms.mean_shift is fn
-        X = clustering.lot_row_points(150, seed=3)
-        labels, centres = cl.mean_shift(X, 2.0)
-        assert labels.shape == (150,) and centres.shape[1] == 2 and fn.calls == 1
-    assert cl.mean_shift is before and ms.mean_shift is before
+    fn = SklearnMeanShift()
+    X = clustering.lot_row_points(150, seed=3)
+    labels, centres = fn(X, 2.0)
+    assert labels.shape == (150,) and centres.shape[1] == 2 and fn.calls == 1
+    rows = [Row(1, "perpendicular", 5.0, 6, 2.5, [True, False, True, True, False, True])]
+    seg = synth_segment(rows, 0.0, 30.0, seed=2)
+    m, _ = stall_map(rows)
+    ours = detect_segment(seg, six_srr_vehicle(), m)
+    theirs = detect_segment(seg, six_srr_vehicle(), m, baseline_params(), mean_shift=fn)
+    assert fn.calls >= 2  # the row's side was clustered through scikit-learn
+    assert cl.mean_shift is before  # and nothing was swapped in the detector's modules
+    assert [s.occupied for s in theirs.stalls] == [s.occupied for s in ours.stalls]
 
 
 def test_baseline_params_use_the_plain_svm():
-    p = baseline_params()
+    p = baseline_params().margins
     assert p.svm_nu == 0.0  # C-SVC, SVC(kernel="linear")
     assert p.svm_max_points >= 1 << 20  # on every point of the two clusters
+    assert not p.svm_fast_fit  # the estimator's own fit
 
 
 def test_lot_row_points_shape():

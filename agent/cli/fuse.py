@@ -19,9 +19,10 @@ def add_parser(sub) -> None:
             "replayed (a vehicle's seq seen before) messages and counts each kind; fuses "
             "every stall judgement into a per-stall Bayesian belief (measurement model from "
             "a calibration file, decay toward the prior by a Markov model of arrivals and "
-            "departures); keeps its state in SQLite (WAL); serves the map as GeoJSON over "
-            "HTTP (/map.geojson, /stats) and as a file. With --simulate: the many-cars "
-            "simulation instead."
+            "departures); keeps its state in SQLite (WAL); serves the map over HTTP (a page "
+            "at /, the stalls near a point ranked by P(free) at /free, /map.geojson, /stats: "
+            "docs/http.md) and as a GeoJSON file. With --simulate: the many-cars simulation "
+            "instead."
         ),
         epilog=(
             "examples:\n"
@@ -42,8 +43,16 @@ def add_parser(sub) -> None:
         help="the state database (default "
         "$STATE_DIRECTORY/fusion.sqlite or /var/lib/parkagent/fusion.sqlite)",
     )
-    p.add_argument("--keys", metavar="FILE", help="per-vehicle HMAC keys (TOML [keys] table)")
-    p.add_argument("--calibration", metavar="FILE", help="Type I/II per kind (parkagent calibrate)")
+    p.add_argument(
+        "--keys",
+        metavar="FILE",
+        help="per-vehicle HMAC keys (TOML [keys] table); required, but for --simulate",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="Type I/II per kind (`parkagent calibrate` writes it); required to fuse",
+    )
     p.add_argument("--map", metavar="FILE", help="the stall map (GeoJSON): kinds and outlines")
     p.add_argument(
         "--udp",
@@ -80,7 +89,11 @@ def add_parser(sub) -> None:
         metavar="DIR",
         help="read spool files (*.msgpack, recursively) from DIR (repeatable)",
     )
-    p.add_argument("--http", metavar="HOST:PORT", help="serve /map.geojson and /stats here")
+    p.add_argument(
+        "--http",
+        metavar="HOST:PORT",
+        help="serve the map page (/), /free, /map.geojson and /stats here",
+    )
     p.add_argument("--geojson", metavar="FILE", help="keep the map in this GeoJSON file")
     p.add_argument(
         "--geojson-interval",
@@ -115,17 +128,19 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--max-age",
         type=float,
-        default=7 * 86400.0,
+        default=None,
         metavar="S",
         help="count signed segments ending more than S before this clock as stale, not "
-        "fused (default 604800, a week; negative: no check, for replays of old trips)",
+        "fused (default 604800, a week; with --once, no limit: a batch import of old "
+        "trips; negative: no check)",
     )
     p.add_argument(
         "--map-time",
         choices=("now", "latest"),
-        default="now",
-        help="the time the map is predicted to: the clock, or the newest "
-        "observation (for replayed old data)",
+        default=None,
+        help="the time the map is predicted to: the clock ('now', the default of the "
+        "service), or the newest observation ('latest', the default of --once, for trips "
+        "recorded earlier)",
     )
     p.add_argument(
         "--once",
@@ -143,7 +158,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="run the many-cars simulation and print the accuracy table",
     )
-    from agent.sim.fleet import add_arguments
+    from agent.sim.fleet_options import add_arguments
 
     add_arguments(sim)
     p.set_defaults(func=run)
@@ -193,9 +208,9 @@ def run(args: argparse.Namespace) -> int:
         geojson_interval_s=max(args.geojson_interval, 0.1),
         spool_interval_s=max(args.spool_interval, 0.05),
         max_future_s=None if args.max_future < 0 else args.max_future,
-        max_age_s=None if args.max_age < 0 else args.max_age,
+        max_age_s=_max_age(args),
         rcvbuf_bytes=max(args.rcvbuf, 1),
-        map_time=args.map_time,
+        map_time=args.map_time or ("latest" if args.once else "now"),
     )
     with FusionService(cfg) as svc:
         n = svc.run(once=args.once, ready_out=sys.stdout)
@@ -207,7 +222,33 @@ def run(args: argparse.Namespace) -> int:
                 f"{st['stale']} stale, {st['unknown_vehicle']} from unknown vehicles "
                 f"(totals in {cfg.db})"
             )
+            _say_map_time(svc.map_doc(), cfg.map_time)
     return 0
+
+
+# A belief this close to its prior carries nothing of the observations any more.
+AT_PRIOR = 0.005
+
+
+def _say_map_time(doc: dict, map_time: str) -> None:
+    """Which time the map was predicted to, and a warning when that time is so long after
+    the observations that every stall has decayed back to its prior (the map then says
+    nothing the trips saw)."""
+    from agent.fusion.geojson import iso_utc
+
+    seen = [f["properties"] for f in doc["features"] if f["properties"]["last_seen"]]
+    if not seen:
+        return
+    newest = max(p["last_seen"] for p in seen)
+    print(f"map predicted to {doc['t_utc']} ({map_time}); newest observation {iso_utc(newest)}")
+    if all(abs(p["p_occupied"] - p["prior"]) < AT_PRIOR for p in seen):
+        age_h = (doc["t"] - newest) / 3600.0
+        print(
+            f"parkagent fuse: warning: all {len(seen)} observed stalls have decayed to their "
+            f"prior: the map's time is {age_h:,.1f} h after the newest observation"
+            + ("; --map-time latest predicts it to that observation" if map_time == "now" else ""),
+            file=sys.stderr,
+        )
 
 
 def _add_key(args: argparse.Namespace) -> int:
@@ -223,3 +264,10 @@ def _add_key(args: argparse.Namespace) -> int:
     print("[keys]")
     print(f'"{vid}" = "{key.hex()}"')
     return 0
+
+
+def _max_age(args: argparse.Namespace) -> float | None:
+    """--max-age as the service takes it: None for no limit."""
+    if args.max_age is None:
+        return None if args.once else 7 * 86400.0
+    return None if args.max_age < 0 else args.max_age

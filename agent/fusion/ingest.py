@@ -2,8 +2,9 @@
 
 Every message, whatever carried it, goes through ``Ingestor.submit`` and gets one verdict:
 
-- ``malformed``: not one msgpack map, or not an occupancy message (interfaces.md section
-  6: schema, vehicle_id, seq, segment times, stall judgements) — the reason is counted too;
+- ``malformed``: not one msgpack map, or not an occupancy message (docs/formats.md
+  §6 (messages): schema, vehicle_id, seq, segment times, stall judgements) — the reason is
+  counted too;
 - ``unknown_vehicle``: its vehicle_id has no key in the key file;
 - ``forged``: no ``hmac`` or a wrong one (``agent.fusion.auth``);
 - ``stale``: genuine but too old to be fused: its segment ended more than ``max_age_s``
@@ -12,7 +13,7 @@ Every message, whatever carried it, goes through ``Ingestor.submit`` and gets on
   than the map knows). A late message within that window is fused in its place in time:
   it never overwrites a newer belief (``BeliefMap.observe``);
 - ``replayed``: a report with this (vehicle_id, seq) is stored already (seq counts up per
-  vehicle and never repeats, interfaces.md section 6, so a second one is a replay, or the
+  vehicle and never repeats, docs/formats.md §6 (messages), so a second one is a replay, or the
   same message once over the air and once from the spool);
 - ``accepted``: stored, and its stall judgements fused into the beliefs.
 
@@ -119,6 +120,7 @@ class Ingestor:
         self.session: Counter[str] = Counter()  # this process's verdicts (committed or not)
         self.failures = 0  # messages whose processing raised (isolated, quarantined)
         self.last_failure: str | None = None
+        self.changed: set[str] = set()  # stalls whose stored belief changed (take_changed)
 
     def restore(self) -> int:
         """Loads the beliefs and their recent history from the database (after a start)."""
@@ -149,6 +151,12 @@ class Ingestor:
             for key, (t, stalls) in self.store.recent_messages(since).items():
                 self.beliefs.restore_message(key, t, stalls)
         return n
+
+    def take_changed(self) -> set[str]:
+        """The stalls whose stored belief changed since the last call (the service calls
+        it after each commit: the map page's change cursor)."""
+        out, self.changed = self.changed, set()
+        return out
 
     def _count(self, kind: str, reason: str = "") -> None:
         self.store.bump(kind)
@@ -254,6 +262,8 @@ class Ingestor:
         if late:
             self.store.revise_beliefs(late)
             self.store.bump("late", 1)
+        self.changed.update(r[0] for r in rows)
+        self.changed.update(r[3] for r in late)
         revs = self.beliefs.take_revisions()
         if revs:
             # Earlier messages weighed again: their observations and their stalls' beliefs.
@@ -262,6 +272,7 @@ class Ingestor:
             )
             mine = {s["id"] for s in stalls}
             revised = sorted({r.stall_id for r in revs} - mine)
+            self.changed.update(revised)
             self.store.revise_beliefs(
                 (b.p_occupied, b.t, b.observations, sid)
                 for sid in revised

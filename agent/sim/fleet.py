@@ -19,18 +19,24 @@ and the fused map is scored against the truth.
 - freshness: the age of each stall's last observation sampled every minute, and the map's
   accuracy at any moment by that age (the belief relaxing toward the prior).
 
-The world. Each place (the ``lot`` and ``street`` scenes of ``agent.sim.scenes``) is built
-once from the world seed with every stall holding a car (occupancy 1), which gives each
-stall a realistically parked car's pose. Each stall then gets hours of occupied intervals
-from the scenes' alternating renewal process (``occupancy_intervals``: the place's
-occupancy and turnover), and each interval a car of its own (drawn from the scenes' fleet
-mix, kept inside the stall), present only during its interval (the radar model honours
-t_on / t_off). A pass is the same scene built from the pass's own seed and start time,
-whose trajectory (speed, the driver's wander) and traffic (oncoming cars, pedestrians,
-a car ahead) are laid on the world's stalls and cars: the scene's route depends only on
-the frame and the row length, so it runs down the same aisle or street. The street's
-cross traffic is left out (it would cross the world's parked cars); the probe stops where
-the pass's own street had its stop sign.
+The world. Each place (the ``lot`` and ``street`` scenes of ``agent.sim.scenes``, with their
+background unless ``--no-background``) is built once from the world seed with every stall
+holding a vehicle (occupancy 1), which gives each stall a realistically parked car's pose
+(off centre, off angle). What is not parked in a mapped stall stays as it is: the hedges,
+walls, fences, bushes and poles, the cars of unmapped rows. Each stall then gets hours of
+occupied intervals from the scenes' alternating renewal process (``occupancy_intervals``:
+the place's occupancy and turnover), and each interval a vehicle of its own (drawn from the
+place's mix: cars, long vehicles, motorcycles; kept inside the stall; where the stall held a
+motorcycle or a long vehicle, square in its middle), present only during its interval (the
+radar model honours t_on / t_off). Cars over a line (which want a free neighbour, and the
+base world has none), long vehicles reaching into the next stall and cars past the head line
+are the single-trip scenes' only: an arrival here fits its own stall (the truth rule of
+agent.sim.stall_truth applies all the same). A pass is the same scene built from the pass's
+own seed and start time, whose trajectory (speed, the driver's wander) and traffic (oncoming
+cars, pedestrians, a car ahead) are laid on the world's stalls and cars: the scene's route
+depends only on the frame and the row length, so it runs down the same aisle or street. The
+street's cross traffic is left out (it would cross the world's parked cars); the probe stops
+where the pass's own street had its stop sign.
 
 Passes come at random (a Poisson process per place, ``--pass-interval`` minutes apart on
 average), each by one of ``--cars`` vehicles, whose seq counts up over its passes. The
@@ -52,6 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.evaluate import Counts, pct
+from agent.sim.fleet_options import FleetOptions, add_arguments, options_from_args  # noqa: F401
 
 # Places: scene name, the stalls option (lot: per row; street: total), the kind.
 PLACES = {
@@ -59,22 +66,6 @@ PLACES = {
     "street": {"stalls": 40, "kind": "parallel"},
 }
 PASS_BUCKETS = (1, 2, 3, 5, 10)
-
-
-@dataclass
-class FleetOptions:
-    seed: int = 1
-    hours: float = 3.0
-    cars: int = 6
-    pass_interval_min: float = 10.0
-    turnover_per_h: dict = field(default_factory=lambda: {"lot": 0.5, "street": 1.0})
-    occupancy: dict = field(default_factory=lambda: {"lot": 0.7, "street": 0.65})
-    calibration_trips: int = 6  # per place: fewer drives underestimate rare whole-segment errors
-    calibration: Path | None = None  # use this file instead of calibrating
-    jobs: int = 0  # 0: the CPU count
-    work_dir: Path | None = None  # keeps calibration.json, fusion.sqlite, map.geojson
-    start_utc: float | None = None
-    sample_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -111,24 +102,43 @@ def _default_t0() -> float:
 
 def build_world(place: str, opt: FleetOptions):
     """The place's scene with hours of arrivals and departures (module docstring)."""
-    from agent.sim.scenes import SceneOptions, build_scene, draw_car, occupancy_intervals
-    from agent.sim.world import KIND_CAR, StaticObjects
+    from agent.sim.scenes import SceneOptions, build_scene, occupancy_intervals
+    from agent.sim.stall_truth import settle_truth, stall_axes
+    from agent.sim.vehicles import CAR_CATALOG, VehicleMix, draw_parked
+    from agent.sim.world import KIND_CAR, StaticObjects, is_vehicle
 
-    key = (place, opt.seed, opt.hours, opt.turnover_per_h[place], opt.occupancy[place])
+    key = (
+        place,
+        opt.seed,
+        opt.hours,
+        opt.turnover_per_h[place],
+        opt.occupancy[place],
+        opt.background,
+    )
     if key in _WORLDS:
         return _WORLDS[key]
     t0 = opt.start_utc if opt.start_utc is not None else _default_t0()
     base = build_scene(
         place,
-        SceneOptions(seed=opt.seed, stalls=PLACES[place]["stalls"], occupancy=1.0, start_utc=t0),
+        SceneOptions(
+            seed=opt.seed,
+            stalls=PLACES[place]["stalls"],
+            occupancy=1.0,
+            start_utc=t0,
+            background=opt.background,
+        ),
     )
     rng = np.random.default_rng([opt.seed, 7001, list(PLACES).index(place)])
     occ = opt.occupancy[place]
+    mix = base.habits.mix if base.habits is not None else VehicleMix()
     span = (t0 - 3600.0, t0 + opt.hours * 3600.0 + 3600.0)
     objs = base.objects
-    keep = (objs.kind != KIND_CAR) | (objs.stall < 0)
+    # What stays: everything but the vehicles parked in the map's stalls (the background,
+    # the cars of unmapped rows); those are replaced by the hours of arrivals.
+    keep = ~is_vehicle(objs.kind) | (objs.stall < 0)
     rows = [tuple(float(c[i]) for c in _columns(objs)) for i in np.flatnonzero(keep)]
     car_of_stall = {int(objs.stall[i]): i for i in np.flatnonzero(~keep)}
+    longest_car = max(c[2][1] for c in CAR_CATALOG)
     stalls = []
     for si, st in enumerate(base.stalls):
         intervals = occupancy_intervals(
@@ -137,29 +147,38 @@ def build_world(place: str, opt: FleetOptions):
         st = replace(st, occupied=intervals)
         stalls.append(st)
         i = car_of_stall.get(si)
-        if i is None:
-            continue
-        cx, cy, h = float(objs.cx_m[i]), float(objs.cy_m[i]), float(objs.heading_rad[i])
+        if i is not None and objs.kind[i] == KIND_CAR and objs.length_m[i] <= longest_car:
+            # A plain car's pose (off centre, off angle, over a line) for every arrival.
+            cx, cy, h = float(objs.cx_m[i]), float(objs.cy_m[i]), float(objs.heading_rad[i])
+            base_l, base_w = float(objs.length_m[i]), float(objs.width_m[i])
+        else:
+            # The stall held a motorcycle, a long vehicle or none (a neighbour's reached in):
+            # its arrivals park square in its middle.
+            ctr, axis, _ = stall_axes(st.polygon_m)
+            cx, cy, h = float(ctr[0]), float(ctr[1]), float(np.arctan2(axis[1], axis[0]))
+            base_l, base_w = 0.0, 0.0
         half_l, half_w = _room(st.polygon_m, cx, cy, h)
-        half_l = max(half_l, objs.length_m[i] / 2)
-        half_w = max(half_w, objs.width_m[i] / 2)
+        half_l = max(half_l, base_l / 2)
+        half_w = max(half_w, base_w / 2)
         for t_on, t_off in intervals:
-            length, width, rcs = draw_car(rng)
+            v = draw_parked(rng, mix)
             rows.append(
                 (
                     cx,
                     cy,
                     h,
-                    min(length, 2 * half_l),
-                    min(width, 2 * half_w),
-                    float(KIND_CAR),
-                    rcs,
+                    min(v.length_m, 2 * half_l),
+                    min(v.width_m, 2 * half_w),
+                    float(v.kind),
+                    v.rcs_dbsm,
                     t_on,
                     t_off,
                     float(si),
                 )
             )
     world = replace(base, stalls=stalls, objects=StaticObjects.from_rows(rows))
+    # A car over a line takes its neighbour while it is there (agent.sim.stall_truth).
+    settle_truth(world.stalls, world.objects)
     _WORLDS[key] = world
     return world
 
@@ -201,6 +220,7 @@ def pass_scene(spec: PassSpec, opt: FleetOptions):
             stalls=PLACES[spec.place]["stalls"],
             start_utc=spec.t0,
             vehicle_id=spec.vehicle_id,
+            background=opt.background,
         ),
     )
     return replace(
@@ -295,7 +315,7 @@ def schedule(opt: FleetOptions) -> list[PassSpec]:
 # -------------------------------------------------------------------- calibration
 
 
-def _calibration_trip(args: tuple[str, int]) -> tuple[str, dict, dict]:
+def _calibration_trip(args: tuple[str, int, bool]) -> tuple[str, dict, dict]:
     """One independent trip of a place's scene (the scene's own random occupancy), evaluated
     against its truth: its counts per kind, and its segments' judgements per kind (for the
     share of misregistered segments and the rates per confidence bin)."""
@@ -309,11 +329,15 @@ def _calibration_trip(args: tuple[str, int]) -> tuple[str, dict, dict]:
     from agent.sim.trip import simulate_to_dir
     from agent.trip import find_trip
 
-    place, seed = args
+    place, seed, background = args
     with tempfile.TemporaryDirectory(prefix="parkagent-cal-") as tmp:
         # The scene's own random occupancy and speeds: calibration drives are ordinary
         # drives past places of the same kinds, with ground truth.
-        simulate_to_dir(place, tmp, SceneOptions(seed=seed, stalls=PLACES[place]["stalls"]))
+        simulate_to_dir(
+            place,
+            tmp,
+            SceneOptions(seed=seed, stalls=PLACES[place]["stalls"], background=background),
+        )
         files = find_trip(tmp)
         m = load_stall_map(files.map, SkipCounter())
         messages = replay_trip(files).messages
@@ -338,14 +362,17 @@ def calibrate(opt: FleetOptions, pool, work: Path):
     if opt.calibration is not None:
         return load_calibration(opt.calibration), opt.calibration
     jobs = [
-        (place, 900000 + opt.seed * 100 + k)
+        (place, 900000 + opt.seed * 100 + k, opt.background)
         for place in PLACES
         for k in range(opt.calibration_trips)
     ]
     counts: dict = {}
     segments: dict = {}
     names = []
-    for name, by_kind, segs in _map(pool, _calibration_trip, jobs):
+    done = _map(
+        pool, _calibration_trip, jobs, "calibration trip", lambda job: f"{job[0]}, seed {job[1]}"
+    )
+    for name, by_kind, segs in done:
         merge_counts(counts, by_kind)
         for kind, v in segs.items():
             segments.setdefault(kind, []).extend(v)
@@ -554,10 +581,24 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
 # -------------------------------------------------------------------------- running
 
 
-def _map(pool, fn, items):
-    if pool is None:
-        return [fn(x) for x in items]
-    return list(pool.map(fn, items, chunksize=1))
+def progress(text: str) -> None:
+    """A progress line on stderr (the report itself goes to stdout): a run takes minutes."""
+    print(f"parkagent fuse --simulate: {text}", file=sys.stderr, flush=True)
+
+
+def _map(pool, fn, items, what: str = "", describe=None):
+    """fn over items (in a process pool when there is one), in order; with ``what``, a
+    progress line as each one is done (``describe(item)`` says which)."""
+    items = list(items)
+    results = (fn(x) for x in items) if pool is None else pool.map(fn, items, chunksize=1)
+    out = []
+    t0 = time.perf_counter()
+    for i, r in enumerate(results, 1):
+        out.append(r)
+        if what:
+            which = f" ({describe(items[i - 1])})" if describe is not None else ""
+            progress(f"{what} {i}/{len(items)}{which}, {time.perf_counter() - t0:.0f} s")
+    return out
 
 
 def _pass_job(args):
@@ -585,8 +626,15 @@ def run_fleet(opt: FleetOptions, out=None) -> FleetReport:
         cal, cal_path = calibrate(opt, pool, work)
         t_cal = time.perf_counter() - t_wall
         specs = schedule(opt)
-        results = _map(pool, _pass_job, [(s, opt) for s in specs])
+        results = _map(
+            pool,
+            _pass_job,
+            [(s, opt) for s in specs],
+            "pass simulated and replayed",
+            lambda job: f"{job[0].vehicle_id} at the {job[0].place}",
+        )
         t_sim = time.perf_counter() - t_wall - t_cal
+        progress(f"fusing the {len(results)} passes' messages and scoring them")
         report = fuse_and_score(results, cal, opt, work)
     finally:
         if pool is not None:
@@ -704,60 +752,6 @@ def _format(rep: FleetReport, opt, cal, cal_path, results, kept: Path | None) ->
     if kept is not None:
         L.append(f"kept in {kept}: calibration.json, fusion.sqlite, map.geojson")
     return L
-
-
-def add_arguments(p) -> None:
-    """The simulation's options (shared with `parkagent fuse --simulate`)."""
-    d = FleetOptions()
-    p.add_argument("--seed", type=int, default=d.seed, help=f"world seed (default {d.seed})")
-    p.add_argument("--hours", type=float, default=d.hours, help=f"default {d.hours:g}")
-    p.add_argument("--cars", type=int, default=d.cars, help=f"probe cars (default {d.cars})")
-    p.add_argument(
-        "--pass-interval",
-        type=float,
-        default=d.pass_interval_min,
-        metavar="MIN",
-        help=f"mean minutes between passes of a place (default {d.pass_interval_min:g})",
-    )
-    p.add_argument("--turnover-lot", type=float, default=d.turnover_per_h["lot"], metavar="R")
-    p.add_argument("--turnover-street", type=float, default=d.turnover_per_h["street"], metavar="R")
-    p.add_argument(
-        "--calibration-trips",
-        type=int,
-        default=d.calibration_trips,
-        metavar="N",
-        help=f"independent trips per place to calibrate from (default {d.calibration_trips})",
-    )
-    p.add_argument("--jobs", type=int, default=0, help="parallel trips (default: CPU count)")
-    p.add_argument("--sim-dir", metavar="DIR", help="keep calibration, database and map here")
-
-
-def options_from_args(args) -> FleetOptions:
-    for name, lo, hi in (("hours", 0.1, 24.0), ("pass_interval", 1.0, 600.0)):
-        v = getattr(args, name)
-        if not lo <= v <= hi:
-            raise ValueError(f"--{name.replace('_', '-')} must be in {lo:g}..{hi:g}")
-    if not 1 <= args.cars <= 1000:
-        raise ValueError("--cars must be in 1..1000")
-    if not 0 <= args.calibration_trips <= 50:
-        raise ValueError("--calibration-trips must be in 0..50")
-    for v in (args.turnover_lot, args.turnover_street):
-        if not 0.0 < v <= 60.0:
-            raise ValueError("--turnover-* must be in (0, 60] per stall-hour")
-    cal = getattr(args, "calibration", None)
-    if cal is None and args.calibration_trips == 0:
-        raise ValueError("--calibration-trips 0 needs --calibration FILE")
-    return FleetOptions(
-        seed=args.seed,
-        hours=args.hours,
-        cars=args.cars,
-        pass_interval_min=args.pass_interval,
-        turnover_per_h={"lot": args.turnover_lot, "street": args.turnover_street},
-        calibration_trips=args.calibration_trips,
-        calibration=Path(cal) if cal else None,
-        jobs=max(args.jobs, 0),
-        work_dir=Path(args.sim_dir) if args.sim_dir else None,
-    )
 
 
 def run_from_args(args) -> int:

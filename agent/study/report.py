@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.evaluate import reliability
 from agent.study import bandwidth as bw_mod
 from agent.study import steps as steps_mod
 from agent.study.data import OFF_STREET, ON_STREET, SETTINGS
@@ -257,6 +258,24 @@ def _segments_section(R) -> str:
     )
 
 
+def _reliability_section(R) -> str:
+    """p_occupied's bins against the share of their stalls truly occupied (the test
+    trips, this detector): where p means what it says, the share lies inside its bin."""
+    rows = []
+    for setting in SETTINGS:
+        judged = [
+            ("", p, occ)
+            for sc in R.test_scores.get("ours", [])
+            if sc.setting == setting
+            for p, occ in sc.judged
+        ]
+        for lo, hi, n, share, right in reliability(judged):
+            rows.append([setting, f"{lo:.1f}-{hi:.1f}", str(n), _pct(share), _pct(right)])
+    if not rows:
+        return "*No test stalls with truth.*"
+    return table(["setting", "p_occupied", "stalls", "truly occupied", "judged right"], rows)
+
+
 def _regression_section(R) -> str:
     rows = []
     for variant, label in (("paper", "paper's method"), ("ours", "ours")):
@@ -309,13 +328,15 @@ def _params_section(R) -> str:
     base = R.base_params
     tuned = R.tuned_params.get("ours", base)
     lines = [
-        f"- base detector: bandwidth {base.bandwidth_perpendicular_m:g} m perpendicular, "
-        f"{base.bandwidth_parallel_m:g} m parallel (agent.detect.params.DetectParams defaults)",
+        f"- base detector: bandwidth {base.clustering.bandwidth_perpendicular_m:g} m "
+        f"perpendicular, {base.clustering.bandwidth_parallel_m:g} m parallel "
+        "(agent.detect.params.ClusterParams defaults)",
         f"- tested with the bandwidths chosen on the training trips: "
-        f"{tuned.bandwidth_perpendicular_m:g} m perpendicular, "
-        f"{tuned.bandwidth_parallel_m:g} m parallel (ours); "
-        f"{R.tuned_params.get('paper', base).bandwidth_perpendicular_m:g} m / "
-        f"{R.tuned_params.get('paper', base).bandwidth_parallel_m:g} m (paper's method)",
+        f"{tuned.clustering.bandwidth_perpendicular_m:g} m perpendicular, "
+        f"{tuned.clustering.bandwidth_parallel_m:g} m parallel (ours); "
+        f"{R.tuned_params.get('paper', base).clustering.bandwidth_perpendicular_m:g} m / "
+        f"{R.tuned_params.get('paper', base).clustering.bandwidth_parallel_m:g} m "
+        "(paper's method)",
         "- step one: positions in the true frame (the simulator's GPS error taken out of every "
         "point; for a recorded trip, the detector's registration against the map); a cluster "
         "is on a car when the one-to-one pairing along the row puts it within half a stall "
@@ -389,6 +410,15 @@ def write_report(R) -> Path:
         "",
         _img(R, "speed", "error rate against speed"),
         "",
+        "## e. Does p_occupied mean what it says? (reliability)",
+        "",
+        "Each stall judged on the test trips by this detector, binned by its p_occupied, "
+        "against the share of the bin's stalls truly occupied: calibrated, that share lies "
+        "inside the bin, and of the stalls judged with p >= 0.9 or < 0.1 at least 95 % are "
+        "right.",
+        "",
+        _reliability_section(R),
+        "",
         "## A test trip, stall by stall (`parkagent plot`)",
         "",
         _img(R, "trip", "a test trip"),
@@ -398,11 +428,13 @@ def write_report(R) -> Path:
         _params_section(R),
         "",
     ]
+    from agent.io.atomic import write_atomic
+
+    # whole or not at all: a study that fails leaves the last report as it was
     path = out / "report.md"
-    path.write_text("\n".join(md), encoding="utf-8")
-    (out / "results.json").write_text(
-        json.dumps(results_json(R), indent=1, default=float) + "\n", encoding="utf-8"
-    )
+    results = json.dumps(results_json(R), indent=1, default=float) + "\n"
+    write_atomic(out / "results.json", results.encode("utf-8"), fsync=False)
+    write_atomic(path, "\n".join(md).encode("utf-8"), fsync=False)
     return path
 
 

@@ -26,6 +26,9 @@ class SegmentScore:
     role: str
     speed_mph: float
     counts: Counts
+    # (p_occupied, truly occupied) of every stall judged that the truth knows: the
+    # reliability table's rows
+    judged: list[tuple[float, bool]] = dataclasses.field(default_factory=list)
 
     @property
     def observed(self) -> int:
@@ -40,12 +43,18 @@ class SegmentScore:
 
 
 def score_segment(trip: StudyTrip, rec: SegmentRecord, result: SegmentResult) -> SegmentScore:
+    judged = []
     if trip.truth is None:
         counts = Counts()
     else:
         ev = evaluate_messages([segment_message(rec, result)], trip.truth, trip.kinds)
         counts = ev.total
-    return SegmentScore(rec.key, trip.name, rec.setting, rec.role, rec.speed_mph, counts)
+        t0, t1 = rec.segment.t_start, rec.segment.t_end
+        for st in result.stalls:
+            occ = trip.truth.occupied_at(st.id, t0, t1)
+            if occ is not None:
+                judged.append((float(st.p_occupied), bool(occ)))
+    return SegmentScore(rec.key, trip.name, rec.setting, rec.role, rec.speed_mph, counts, judged)
 
 
 def pooled(scores: Iterable[SegmentScore]) -> Counts:
@@ -101,17 +110,21 @@ def rerun(
 def without_void_split(params):
     """The paper's step one: plain mean-shift clusters (this detector's split of a
     cluster where its row has an empty stretch switched off)."""
-    return dataclasses.replace(params, min_void_m=1e9)
+    return dataclasses.replace(
+        params, clustering=dataclasses.replace(params.clustering, min_void_m=1e9)
+    )
 
 
 def with_bandwidth(params, setting: str, bandwidth_m: float):
     from agent.study.data import ON_STREET
 
     if setting == ON_STREET:
-        return dataclasses.replace(params, bandwidth_parallel_m=bandwidth_m)
-    return dataclasses.replace(
-        params, bandwidth_perpendicular_m=bandwidth_m, bandwidth_angled_m=bandwidth_m
-    )
+        cp = dataclasses.replace(params.clustering, bandwidth_parallel_m=bandwidth_m)
+    else:
+        cp = dataclasses.replace(
+            params.clustering, bandwidth_perpendicular_m=bandwidth_m, bandwidth_angled_m=bandwidth_m
+        )
+    return dataclasses.replace(params, clustering=cp)
 
 
 def one_step_judgement(trip: StudyTrip, rec: SegmentRecord, res: SegmentResult) -> SegmentResult:

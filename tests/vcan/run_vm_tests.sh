@@ -14,7 +14,7 @@
 # repo root inside the guest; pytest runs with <repo>/.venv/bin/python, which must exist.
 #
 # Environment (all optional):
-#   PARKAGENT_VM_TIMEOUT  whole VM run, boot included, in seconds (default 1200)
+#   PARKAGENT_VM_TIMEOUT  whole VM run, boot included, in seconds (default 1800)
 #   PARKAGENT_VM_CPUS     guest vCPUs (default 2)
 #   PARKAGENT_VM_MEMORY   guest memory (default 2G; heavy imports need well over 1G)
 #   PARKAGENT_VM_SETUP    0 to skip tests/vcan/setup_vm.sh (default 1: run it, ~1 s when done)
@@ -29,7 +29,7 @@ set -uo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd -P)
 repo=$(cd "$here/../.." && pwd -P)
 cache=${PARKAGENT_VM_CACHE:-/var/cache/parkagent-vm}
-limit=${PARKAGENT_VM_TIMEOUT:-1200}
+limit=${PARKAGENT_VM_TIMEOUT:-1800}
 cpus=${PARKAGENT_VM_CPUS:-2}
 memory=${PARKAGENT_VM_MEMORY:-2G}
 
@@ -44,6 +44,11 @@ if [ "${1:-}" = --exec ]; then
     }
     shell_cmd=$2
 else
+    # One process, the tests in order: the daemon-heavy modules start their daemon early
+    # (conftest.py's prestart) so its minute of imports overlaps the tests before them.
+    # pytest-xdist works too (-n 2 --dist loadfile: each worker on its own vcan interface),
+    # but under software emulation on a shared 2-core host two workers made the run slower
+    # (990 s against 870 s) and starved a daemon's start past 400 s.
     [ $# -gt 0 ] || set -- tests/vcan -q
     py=$repo/.venv/bin/python
     [ -x "$py" ] || {
