@@ -93,11 +93,10 @@ def canonical_value(msg: dict) -> dict:
 def canonical_bytes(msg: dict) -> bytes:
     """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``
     (msgpack's C packer, on a value at most ``MAX_DEPTH`` deep)."""
+    value = canonical_value(msg)
     try:
-        return msgpack.packb(canonical_value(msg), use_bin_type=True)
+        return msgpack.packb(value, use_bin_type=True)
     except (OverflowError, ValueError) as e:  # an int beyond 64 bits, a lone surrogate
-        if isinstance(e, CanonicalError):
-            raise
         raise CanonicalError(str(e)) from None
 
 
