@@ -146,3 +146,43 @@ def test_a_config_file_with_a_400_digit_number():
     for text in ("[gps]\nloss_s = " + "9" * 400, "[gps]\nbaud = " + "9" * 400):
         with pytest.raises(InputError, match=r"a\.toml: \[gps\]"):
             parse_config(parse_toml(text, "a.toml"), "a.toml")
+
+
+def _blf_with(obj: bytes) -> bytes:
+    from agent.fuzz import seeds
+
+    return seeds.log_file("blf") + obj + b"\0" * (-len(obj) % 4)
+
+
+def test_found_a_blf_object_of_size_0(tmp_path):
+    """python-can's BLF reader loops forever on an object of size 0 inside a container
+    (a hang that fills memory): the file is read up to that container, the rest counted."""
+    import struct
+
+    from agent.io.blfcheck import CONTAINER, OBJ_HEADER
+    from agent.io.canlog import R_UNREADABLE, read_can_log
+
+    inner = b"LOBJ" + struct.pack("<HHLL", 32, 1, 0, 1) + bytes(32)
+    body = CONTAINER.pack(0, len(inner)) + inner
+    p = tmp_path / "r.blf"
+    p.write_bytes(_blf_with(OBJ_HEADER.pack(b"LOBJ", 16, 1, 16 + len(body), 10) + body))
+    s = SkipCounter()
+    frames = sum(len(b) for b in read_can_log(p, s))
+    assert frames == 19  # the seed's frames, all of them
+    assert s.counts[R_UNREADABLE] == 1 and "size 0" in s.examples[R_UNREADABLE][0]
+
+
+def test_a_blf_container_that_inflates_without_end(tmp_path):
+    """A few KB of deflate claiming 40 MB (python-can inflates a container whole)."""
+    import zlib
+
+    from agent.io.blfcheck import CONTAINER, MAX_CONTAINER_BYTES, OBJ_HEADER
+    from agent.io.canlog import R_UNREADABLE, read_can_log
+
+    z = zlib.compress(bytes(MAX_CONTAINER_BYTES + (1 << 20)), 9)
+    body = CONTAINER.pack(2, MAX_CONTAINER_BYTES + (1 << 20)) + z
+    p = tmp_path / "r.blf"
+    p.write_bytes(_blf_with(OBJ_HEADER.pack(b"LOBJ", 16, 1, 16 + len(body), 10) + body))
+    s = SkipCounter()
+    assert sum(len(b) for b in read_can_log(p, s)) == 19
+    assert "inflates beyond" in s.examples[R_UNREADABLE][0]

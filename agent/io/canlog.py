@@ -23,6 +23,7 @@ no frame candump writes: such a line is counted as damaged.
 from __future__ import annotations
 
 import gzip
+import io
 import re
 import zlib
 from collections.abc import Iterator
@@ -210,13 +211,39 @@ def _read_python_can(path: Path, kind: str, skips: SkipCounter) -> Iterator[Fram
             filt.close()
         return
     try:
-        reader = can.LogReader(str(path))
+        if _base_suffix(path) == ".blf":
+            reader = _blf_reader(can, path, skips)
+        else:
+            reader = can.LogReader(str(path))
     except Exception as e:  # python-can raises what its format parser raises
         raise InputError(path, f"cannot read: {e}") from None
     try:
         yield from _messages_to_batches(_other_messages(reader, path, skips), skips, block, path)
     finally:
         reader.stop()
+
+
+def _base_suffix(path: Path) -> str:
+    suffixes = [x.lower() for x in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    return suffixes[-1] if suffixes else ""
+
+
+def _blf_reader(can, path: Path, skips: SkipCounter):
+    """python-can's BLF reader on the part of the file it reads without hanging or
+    inflating a container beyond a limit (agent.io.blfcheck); the rest is counted."""
+    from agent.io.blfcheck import LimitedReader, safe_length
+
+    with _open_binary(path) as f:
+        try:
+            limit, why = safe_length(f)
+        except (OSError, EOFError, zlib.error):
+            limit, why = None, None  # python-can meets the same and says so
+    if limit is None:
+        return can.BLFReader(_open_binary(path))
+    skips.skip(R_UNREADABLE, f"{path} (from byte {limit}: {why})")
+    return can.BLFReader(io.BufferedReader(LimitedReader(_open_binary(path), limit)))
 
 
 def _candump_messages(can, filt: CandumpLineFilter, path: Path):
