@@ -380,3 +380,20 @@ def test_radar_profile_errors_name_the_vehicle_file(tmp_path):
     with pytest.raises(InputError) as e:
         FrontEnd(load_vehicle(path))
     assert str(e.value).startswith(f"{path}: ") and "cycle_timeout_s" in str(e.value)
+
+
+def test_the_candump_writer_and_readers_agree_on_names_with_whitespace(tmp_path):
+    """agent.io.candump writes no name the readers would split (a tab is a separator to
+    both of them); a name without whitespace reads back through both readers."""
+    from agent.io.candump import write_candump
+    from agent.io.canlog import read_can_log
+
+    t, ids, data = np.array([1.0, 2.0]), np.array([0x60A, 0x60B]), [b"\x01", b"\x02\x03"]
+    for bad in ("can0\tcan1", "can0 x", "can\x0b0", "can\u00e90", "can0\n"):
+        with pytest.raises(ValueError, match="interface name"):
+            write_candump(tmp_path / "x.log", t, ids, data, iface=bad)
+    write_candump(tmp_path / "ok.log", t, ids, data, iface="vcan-0_x.1")
+    for fast in (False, True):
+        s = SkipCounter()
+        frames = [b for b in read_can_log(tmp_path / "ok.log", s, fast=fast)]
+        assert s.total() == 0 and sum(len(b) for b in frames) == 2

@@ -77,8 +77,8 @@ def format_candump(
     ident = can_id & ~CAN_EFF_FLAG
     if (can_id < 0).any() or (ident > CAN_EFF_MASK).any():
         raise ValueError("CAN ids must be in 0..0x1FFFFFFF, with or without CAN_EFF_FLAG")
-    if not iface or any(c.isspace() for c in iface):
-        raise ValueError(f"bad interface name {iface!r}")
+    if not iface or not (iface.isascii() and iface.isprintable()) or " " in iface:
+        raise ValueError(f"bad interface name {iface!r}")  # the readers split at whitespace
     payload, lengths = _as_payloads(data, dlc, n)
     ext = ((can_id & CAN_EFF_FLAG) != 0) | (ident > CAN_SFF_MASK)
     return b"".join(
