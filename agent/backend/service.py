@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.backend.freespace import FreeQuery, rank_free
-from agent.backend.ingest import DatagramSource, Ingestor, SpoolReader
+from agent.backend.ingest import DEFAULT_RCVBUF, KINDS, DatagramSource, Ingestor, SpoolReader
 from agent.backend.mapview import BeliefTable, ChangeLog, MapGeometry, view_doc
 from agent.backend.store import FusionStore, open_reader, read_beliefs, read_counters
 from agent.model import auth
@@ -61,6 +61,8 @@ class ServiceConfig:
     spool_settle_s: float = 60.0
     batch: int = 256
     max_future_s: float | None = 600.0
+    max_age_s: float | None = 7 * 86400.0  # a week: a car's spool synced after a weekend
+    rcvbuf_bytes: int = DEFAULT_RCVBUF  # each datagram socket's receive queue, asked for
     map_time: str = "now"  # "now": wall clock; "latest": the newest observation's time
     clock: Callable[[], float] = time.time
 
@@ -98,6 +100,7 @@ class FusionService:
                 stall_ids,
                 clock=cfg.clock,
                 max_future_s=cfg.max_future_s,
+                max_age_s=cfg.max_age_s,
             )
             self.restored = self.ingestor.restore()
             # What the page and /free read, kept up to date by the change log.
@@ -111,7 +114,14 @@ class FusionService:
             self._latest_t = max((b.t for b in self.beliefs.beliefs.values() if b.t), default=None)
             self.spool = SpoolReader(cfg.spool, settle_s=cfg.spool_settle_s, batch=cfg.batch)
             for spec in cfg.udp:
-                self.sources.append(self._source("udp", spec))
+                src = self._source("udp", spec)
+                self.sources.append(src)
+                if src.rcvbuf_bytes < cfg.rcvbuf_bytes:
+                    self.log(
+                        f"udp {src.address}: the kernel granted a receive queue of "
+                        f"{src.rcvbuf_bytes} bytes (asked {cfg.rcvbuf_bytes}): bursts beyond it "
+                        "are dropped (counted in /stats); raise net.core.rmem_max"
+                    )
             for spec in cfg.unix:
                 self.sources.append(self._source("unix", spec))
             for i, url in enumerate(cfg.mqtt):
@@ -136,7 +146,7 @@ class FusionService:
 
     def _source(self, kind: str, spec: str) -> DatagramSource:
         try:
-            return DatagramSource(kind, spec)
+            return DatagramSource(kind, spec, rcvbuf=self.cfg.rcvbuf_bytes)
         except ValueError as e:
             raise InputError(spec, str(e)) from None
 
@@ -227,10 +237,7 @@ class FusionService:
             stalls = int(conn.execute("SELECT COUNT(*) FROM beliefs").fetchone()[0])
         finally:
             conn.close()
-        kinds = {
-            k: counters.get(k, 0)
-            for k in ("accepted", "malformed", "unknown_vehicle", "forged", "replayed")
-        }
+        kinds = {k: counters.get(k, 0) for k in KINDS}
         reasons = {k: v for k, v in sorted(counters.items()) if ": " in k}
         return {
             **kinds,
@@ -240,7 +247,20 @@ class FusionService:
             "observations": counters.get("observations", 0),
             "stalls_not_in_map": counters.get("stalls not in map", 0),
             "storage_errors": self.storage_errors,
+            "quarantined": counters.get("quarantined", 0),
+            "unprocessable": self.ingestor.failures,
             "sources": {s.kind + ":" + s.address: s.received for s in self.sources},
+            # Datagrams the kernel dropped (receive queue full) and the queue it granted.
+            "dropped": {
+                s.kind + ":" + s.address: s.update_drops()
+                for s in self.sources
+                if hasattr(s, "update_drops")
+            },
+            "rcvbuf_bytes": {
+                s.kind + ":" + s.address: s.rcvbuf_bytes
+                for s in self.sources
+                if hasattr(s, "rcvbuf_bytes")
+            },
             "spool_dirs": [str(d) for d in self.cfg.spool],
             "http": self.http.counters() if self.http is not None else None,
             "uptime_s": round(time.time() - self.started, 1),
@@ -275,14 +295,8 @@ class FusionService:
             self.ingestor.take_changed()
             with self._changes_lock:
                 self.changes.reset()  # every page reloads what is stored
-            self.beliefs.beliefs.clear()
-            self.beliefs.history.clear()
-            self.beliefs.likelihoods.clear()
-            self.beliefs.keys.clear()
-            self.beliefs.messages.clear()
-            self.beliefs.revisions.clear()
             with contextlib.suppress(sqlite3.Error):
-                self.ingestor.restore()
+                self.ingestor.rebuild()
             return 0
         self._last_commit_ok = True
         changed = self.ingestor.take_changed()
@@ -299,6 +313,12 @@ class FusionService:
             batch += [(src, d, trunc) for d, trunc in src.recv_batch(self.cfg.batch)]
         if not batch:
             return 0
+        return self.ingest_batch(batch, ready)
+
+    def ingest_batch(self, batch: list[tuple], ready: list | None = None) -> int:
+        """(source, bytes, truncated) received: checked, fused and committed as one
+        transaction; a message that fails is counted and isolated, the others stay."""
+        failures = self.ingestor.failures
 
         def work() -> int:
             for src, data, trunc in batch:
@@ -309,7 +329,12 @@ class FusionService:
             return len(batch)
 
         n = self._commit(work)
-        for src in ready:
+        if self.ingestor.failures > failures:
+            self.log(
+                f"{self.ingestor.failures - failures} message(s) could not be processed, "
+                f"quarantined (last: {self.ingestor.last_failure})"
+            )
+        for src in ready if ready is not None else {s for s, _, _ in batch}:
             # A broker's messages are acknowledged only once they are committed.
             if self._last_commit_ok and hasattr(src, "committed"):
                 src.committed()

@@ -10,11 +10,11 @@ otherwise look like a dead receiver. The ``[sinks]`` table is checked by
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.car.sinks import SINK_KEYS
+from agent.model.bounds import parse_toml
 from agent.model.errors import InputError
 from agent.model.tomlkeys import check_tables
 
@@ -41,8 +41,12 @@ class AgentConfig:
 
 
 # section -> key -> (attribute, accepted types, check or None)
-def _positive(v) -> bool:
-    return v > 0
+def _rate(v) -> bool:
+    return 0 < v <= 100_000_000  # bit/s and baud: no bus or serial line is faster
+
+
+def _seconds(v) -> bool:
+    return 0 < v <= 86400.0  # finite, and less than a day (a float of 400 digits is not)
 
 
 def _port(v) -> bool:
@@ -60,15 +64,15 @@ _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
     "can": {
         "interface": ("can_interface", (str,), _nonempty),
         "channel": ("can_channel", (str,), _nonempty),
-        "bitrate": ("can_bitrate", (int,), _positive),
+        "bitrate": ("can_bitrate", (int,), _rate),
     },
     "gps": {
         "source": ("gps_source", (str,), lambda v: v in ("serial", "gpsd", "none")),
         "device": ("gps_device", (str,), _nonempty),
-        "baud": ("gps_baud", (int,), _positive),
+        "baud": ("gps_baud", (int,), _rate),
         "host": ("gpsd_host", (str,), _nonempty),
         "port": ("gpsd_port", (int,), _port),
-        "loss_s": ("gps_loss_s", (int, float), _positive),
+        "loss_s": ("gps_loss_s", (int, float), _seconds),
     },
     "auth": {"key_file": ("key_file", (str,), None)},
     "fusion": {
@@ -78,10 +82,10 @@ _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
 }
 _WANT = {
     "source": "serial, gpsd or none",
-    "bitrate": "a positive integer (bit/s)",
-    "baud": "a positive integer",
+    "bitrate": "a positive integer (bit/s, at most 100,000,000)",
+    "baud": "a positive integer (at most 100,000,000)",
     "port": "a port number 1..65535",
-    "loss_s": "a positive number of seconds",
+    "loss_s": "a positive number of seconds (at most a day)",
 }
 
 
@@ -90,16 +94,13 @@ def load_config(path: str | Path) -> AgentConfig:
     text = ""
     try:
         text = path.read_text(encoding="utf-8")
-        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except IsADirectoryError:
         raise InputError(path, "is a directory, not a config file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(path, f"not valid TOML: {e}") from None
-    return parse_config(doc, path, text)
+    return parse_config(parse_toml(text, path), path, text)
 
 
 def parse_config(doc: dict, path: str | Path, text: str = "") -> AgentConfig:
@@ -130,7 +131,8 @@ def parse_config(doc: dict, path: str | Path, text: str = "") -> AgentConfig:
                 )
             if check is not None and not check(v):
                 raise InputError(
-                    path, f"[{section}] {key} must be {_WANT.get(key, 'non-empty')}, not {v!r}"
+                    path,
+                    f"[{section}] {key} must be {_WANT.get(key, 'non-empty')}, not {str(v)[:40]!r}",
                 )
             if attr in ("vehicle_file", "map_file", "key_file", "calibration_file"):
                 v = rel(v) if v else None

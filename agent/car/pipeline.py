@@ -31,7 +31,7 @@ from agent.car.radar.decoder import RadarDecoder
 from agent.car.radar.detections import Detections
 from agent.car.radar.profile import load_profile
 from agent.car.segmenter import Segmenter, SegmenterParams
-from agent.model.errors import SkipCounter
+from agent.model.errors import InputError, SkipCounter
 from agent.model.projection import UtmProjection
 from agent.model.vehicle import VehicleConfig
 
@@ -64,7 +64,12 @@ class FrontEnd:
         segmenter_params: SegmenterParams | None = None,
     ):
         self.vehicle = vehicle
-        self.profile = load_profile(vehicle.radar, [s.id for s in vehicle.sensors])
+        try:
+            self.profile = load_profile(vehicle.radar, [s.id for s in vehicle.sensors])
+        except InputError as e:
+            if e.path is not None or vehicle.source is None:
+                raise
+            raise InputError(vehicle.source, e.message, e.line) from None  # name the file
         self.decoder = RadarDecoder(self.profile)
         self.nmea = NmeaParser()
         self.clock = ClockSync()
@@ -118,13 +123,29 @@ class FrontEnd:
         )
 
     def push_fixes(self, fixes: Fixes) -> list[Segment]:
-        if len(fixes):
-            self.stats.fixes += len(fixes)
-            self.clock.update(fixes)
-            poses = self.track.extend(fixes)
-            self._project_ready()
-            self.segmenter.push_poses(poses)
-            self.track.trim(self.track.covered_until - POSE_RETAIN_S)
+        if not len(fixes):
+            return self._advance()
+        out: list[Segment] = []
+        cuts = self.track.time_jumps(fixes.t_utc).tolist()
+        starts = [0, *cuts] if cuts[:1] != [0] else cuts
+        for a, b in zip(starts, [*starts[1:], len(fixes)], strict=True):
+            if a in cuts:
+                # The GPS clock went back: what was built on the old time is handed out
+                # now (its watermark would never come again), and the track restarts.
+                self._project_ready(final=True)
+                out += self.segmenter.close()
+                self.track.restart()
+            if b > a:
+                out += self._push_fix_run(fixes.take(slice(a, b)))
+        return out
+
+    def _push_fix_run(self, fixes: Fixes) -> list[Segment]:
+        self.stats.fixes += len(fixes)
+        self.clock.update(fixes)
+        poses = self.track.extend(fixes)
+        self._project_ready()
+        self.segmenter.push_poses(poses)
+        self.track.trim(self.track.covered_until - POSE_RETAIN_S)
         return self._advance()
 
     def close(self) -> list[Segment]:
@@ -231,7 +252,12 @@ class FrontEnd:
         )
 
     def _collect_skips(self) -> None:
-        for source in (self.decoder.skips, self.nmea.skips, self.track.skips):
+        for source in (
+            self.decoder.skips,
+            self.nmea.skips,
+            self.track.skips,
+            self.segmenter.skips,
+        ):
             self.stats.skips.merge(source)
 
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from agent.model.errors import InputError
+from agent.model.errors import InputError, SkipCounter
 
 
 def add_parser(sub) -> None:
@@ -65,7 +65,6 @@ def run(args: argparse.Namespace) -> int:
     from agent.lab.evaluate import evaluate_messages, format_table, to_json
     from agent.lab.truth import load_truth
     from agent.model.errors import SkipCounter
-    from agent.model.messages import read_occupancy_messages
     from agent.model.stallmap import load_stall_map
 
     if args.messages and len(args.trips) > 1:
@@ -83,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             m = load_stall_map(files.map, SkipCounter())
             kinds = dict(zip(m.ids, m.kinds, strict=True))
         messages = (
-            read_occupancy_messages(args.messages)
+            _read_messages(args.messages)
             if args.messages
             else replay_trip(files, progress=replay_progress(files)).messages
         )
@@ -99,6 +98,20 @@ def run(args: argparse.Namespace) -> int:
         json.dump(out, sys.stdout, indent=1)
         print()
     return 0
+
+
+def _read_messages(path: str) -> list[dict]:
+    """The occupancy messages of a file; damaged records (a damaged spool record) and
+    messages that do not validate are skipped and counted on stderr (one line), as a
+    replay's damaged lines are."""
+    from agent.model.errors import SkipCounter
+    from agent.model.messages import read_occupancy_messages
+
+    skips = SkipCounter()
+    out = read_occupancy_messages(path, skips)
+    if skips.total():
+        print(f"parkagent evaluate: {path}: skipped {skips.summary()}", file=sys.stderr)
+    return out
 
 
 def _run_pooled(args: argparse.Namespace) -> int:
@@ -117,8 +130,6 @@ def _run_pooled(args: argparse.Namespace) -> int:
         reliability,
     )
     from agent.lab.truth import load_truth
-    from agent.model.errors import SkipCounter
-    from agent.model.messages import read_messages
     from agent.model.stallmap import load_stall_map
     from agent.model.vehicle import load_vehicle
 
@@ -130,7 +141,7 @@ def _run_pooled(args: argparse.Namespace) -> int:
         truth = load_truth(files.truth)
         stall_map = load_stall_map(files.map, SkipCounter())
         kinds = dict(zip(stall_map.ids, stall_map.kinds, strict=True))
-        messages = read_messages(args.messages) if args.messages else replay_trip(files).messages
+        messages = _read_messages(args.messages) if args.messages else replay_trip(files).messages
         vehicle = load_vehicle(files.vehicle)
         track = PoseTrack(None, vehicle.antenna_x_m, vehicle.antenna_y_m)
         poses = track.extend(read_nmea_log(files.gps, SkipCounter()))

@@ -118,6 +118,23 @@ def add_parser(sub) -> None:
         "negative: no check)",
     )
     p.add_argument(
+        "--rcvbuf",
+        type=int,
+        default=16 << 20,
+        metavar="BYTES",
+        help="each UDP/Unix socket's receive queue (default 16 MiB; the kernel caps it at "
+        "net.core.rmem_max unless the service has CAP_NET_ADMIN); drops are in /stats",
+    )
+    p.add_argument(
+        "--max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="count signed segments ending more than S before this clock as stale, not "
+        "fused (default 604800, a week; with --once, no limit: a batch import of old "
+        "trips; negative: no check)",
+    )
+    p.add_argument(
         "--map-time",
         choices=("now", "latest"),
         default=None,
@@ -191,6 +208,8 @@ def run(args: argparse.Namespace) -> int:
         geojson_interval_s=max(args.geojson_interval, 0.1),
         spool_interval_s=max(args.spool_interval, 0.05),
         max_future_s=None if args.max_future < 0 else args.max_future,
+        max_age_s=_max_age(args),
+        rcvbuf_bytes=max(args.rcvbuf, 1),
         map_time=args.map_time or ("latest" if args.once else "now"),
     )
     with FusionService(cfg) as svc:
@@ -200,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"read {n} spool records: {st['accepted']} accepted, {st['malformed']} "
                 f"malformed, {st['forged']} forged, {st['replayed']} replayed, "
-                f"{st['unknown_vehicle']} from unknown vehicles (totals in {cfg.db})"
+                f"{st['stale']} stale, {st['unknown_vehicle']} from unknown vehicles "
+                f"(totals in {cfg.db})"
             )
             _say_map_time(svc.map_doc(), cfg.map_time)
     return 0
@@ -244,3 +264,10 @@ def _add_key(args: argparse.Namespace) -> int:
     print("[keys]")
     print(f'"{vid}" = "{key.hex()}"')
     return 0
+
+
+def _max_age(args: argparse.Namespace) -> float | None:
+    """--max-age as the service takes it: None for no limit."""
+    if args.max_age is None:
+        return None if args.once else 7 * 86400.0
+    return None if args.max_age < 0 else args.max_age

@@ -32,12 +32,12 @@ import hashlib
 import hmac as hmac_mod
 import re
 import secrets
-import tomllib
 from pathlib import Path
 
 import msgpack
 
 from agent.model.atomic import write_atomic
+from agent.model.bounds import MAX_DEPTH, parse_toml
 from agent.model.errors import InputError
 
 FIELD = "hmac"
@@ -49,28 +49,54 @@ class CanonicalError(ValueError):
     """A value that has no canonical form (a non-string map key, an unknown type)."""
 
 
-def _canon(v):
-    if isinstance(v, dict):
-        out = {}
-        for k in v:
-            if not isinstance(k, str):
-                raise CanonicalError(f"map key {k!r} is not a string")
-        for k in sorted(v, key=lambda s: s.encode("utf-8")):
-            out[k] = _canon(v[k])
-        return out
-    if isinstance(v, list | tuple):
-        return [_canon(x) for x in v]
-    if v is None or isinstance(v, bool | int | float | str | bytes):
-        return v
-    raise CanonicalError(f"no canonical msgpack for a {type(v).__name__}")
+_SCALARS = frozenset((type(None), bool, int, float, str, bytes))
+
+
+def canonical_value(msg: dict) -> dict:
+    """``msg`` without ``"hmac"``, every map's keys in ascending order (code point order
+    is UTF-8 byte order), tuples as lists: what ``canonical_bytes`` packs.
+
+    Built with an explicit stack, not by recursion, and refused beyond
+    ``bounds.MAX_DEPTH`` levels: whatever a sender nests, checking its HMAC costs time
+    linear in its size and never a RecursionError."""
+    body = {k: v for k, v in msg.items() if k != FIELD}
+    root: list = [None]
+    stack: list[tuple[object, object, object, int]] = [(body, root, 0, 0)]
+    while stack:
+        v, parent, slot, depth = stack.pop()
+        if depth >= MAX_DEPTH:
+            raise CanonicalError(f"nested deeper than {MAX_DEPTH} levels")
+        if isinstance(v, dict):
+            for k in v:
+                if type(k) is not str:
+                    raise CanonicalError(f"map key {k!r:.40} is not a string")
+            out: dict | list = {}
+            items = [(k, v[k]) for k in sorted(v)]
+        else:
+            out = [None] * len(v)
+            items = enumerate(v)
+        parent[slot] = out
+        for k, x in items:
+            t = type(x)
+            if t in _SCALARS:
+                out[k] = x
+            elif t is dict or t is list or t is tuple:
+                out[k] = None  # the key's place in a map's order, filled when popped
+                stack.append((x, out, k, depth + 1))
+            elif isinstance(x, bool | int | float | str | bytes):  # a subclass (numpy's float64)
+                out[k] = x
+            else:
+                raise CanonicalError(f"no canonical msgpack for a {t.__name__}")
+    return root[0]
 
 
 def canonical_bytes(msg: dict) -> bytes:
-    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``."""
-    body = {k: v for k, v in msg.items() if k != FIELD}
+    """The bytes the HMAC covers: the canonical msgpack of ``msg`` without ``"hmac"``
+    (msgpack's C packer, on a value at most ``MAX_DEPTH`` deep)."""
+    value = canonical_value(msg)
     try:
-        return msgpack.packb(_canon(body), use_bin_type=True)
-    except (OverflowError, ValueError) as e:  # an int beyond 64 bits
+        return msgpack.packb(value, use_bin_type=True)
+    except (OverflowError, ValueError) as e:  # an int beyond 64 bits, a lone surrogate
         raise CanonicalError(str(e)) from None
 
 
@@ -119,10 +145,7 @@ def load_keys(path: str | Path) -> dict[str, bytes]:
         raise InputError(path, "no such key file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read: {e}") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(path, f"not TOML: {e}") from None
+    doc = parse_toml(text, path)
     table = doc.get("keys", {})
     if not isinstance(table, dict):
         raise InputError(path, '[keys] must be a table of vehicle_id = "hex key"')

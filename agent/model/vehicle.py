@@ -4,14 +4,18 @@ sit."""
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.model.bounds import parse_toml
 from agent.model.errors import InputError, read_text_file
 from agent.model.tomlkeys import check_tables
 
 DEFAULT_PROFILE = "conti-ars-srr"
+# Sensor ids index lookup tables (agent.car.pipeline) and are a few bits in the radars' CAN
+# ids (0..7 on the ARS/SRR family): a byte is plenty, and 10**9 would be an 8 GB table.
+MAX_SENSOR_ID = 255
+MAX_SENSORS = 32  # a car carries 4-8 corner and side radars
 
 # The vehicle file's tables and their keys (docs/formats.md §4 (vehicle file)). A key not
 # listed is an error naming its line and the nearest known key (agent.model.tomlkeys), so a
@@ -62,6 +66,7 @@ class VehicleConfig:
     antenna_y_m: float
     radar: RadarProfileConfig
     sensors: tuple[SensorMount, ...]
+    source: str | None = None  # the file it was read from, for error messages
 
     def sensor(self, sensor_id: int) -> SensorMount | None:
         for s in self.sensors:
@@ -76,18 +81,19 @@ def _num(path: Path, table: dict, key: str, default: float | None = None) -> flo
             raise InputError(path, f"missing key '{key}'")
         return default
     v = table[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise InputError(path, f"'{key}' must be a number, not {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+    except OverflowError:  # an integer of hundreds of digits
+        ok = False
+    if not ok:
+        raise InputError(path, f"'{key}' must be a number, not {str(v)[:40]!r}")
     return float(v)
 
 
 def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     path = Path(path)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        # tomllib's message ends with "(at line L, column C)": keep it, it is the location.
-        raise InputError(path, f"not valid TOML: {e}") from None
+    # tomllib's message ends with "(at line L, column C)": kept, it is the location.
+    doc = parse_toml(text, path)
     check_tables(doc, VEHICLE_KEYS, path, text)
     veh = doc.get("vehicle", {})
     gps = doc.get("gps", {})
@@ -98,14 +104,18 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
     sensors_raw = radar.get("sensors", [])
     if not isinstance(sensors_raw, list) or not sensors_raw:
         raise InputError(path, "no [[radar.sensors]] given")
+    if len(sensors_raw) > MAX_SENSORS:
+        raise InputError(path, f"radar.sensors: more than {MAX_SENSORS} sensors")
     sensors = []
     seen: set[int] = set()
     for i, s in enumerate(sensors_raw):
         if not isinstance(s, dict):
             raise InputError(path, f"radar.sensors[{i}] must be a table")
         sid = s.get("id")
-        if isinstance(sid, bool) or not isinstance(sid, int) or sid < 0:
-            raise InputError(path, f"radar.sensors[{i}].id must be a non-negative integer")
+        if isinstance(sid, bool) or not isinstance(sid, int) or not 0 <= sid <= MAX_SENSOR_ID:
+            raise InputError(
+                path, f"radar.sensors[{i}].id must be an integer in 0..{MAX_SENSOR_ID}"
+            )
         if sid in seen:
             raise InputError(path, f"radar.sensors: sensor id {sid} given twice")
         seen.add(sid)
@@ -139,6 +149,7 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
         antenna_y_m=_num(path, gps, "antenna_y", 0.0),
         radar=profile,
         sensors=tuple(sensors),
+        source=str(path),
     )
 
 

@@ -1,6 +1,6 @@
 // The fused parking map: stalls drawn from /view.json, followed live by polling its change
 // cursor. The colours and fades come from the service (palette); the belief is predicted
-// to the service's time with the same Markov decay as agent.fusion.belief.
+// to the service's time with the same Markov decay as agent.model.belief.
 "use strict";
 (() => {
   const POLL_MS = 1000; // the page follows the map this often (the service's cursor)
