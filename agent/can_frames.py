@@ -1,4 +1,5 @@
-"""A batch of classic CAN frames as arrays: the unit that sources hand to the pipeline.
+"""A batch of CAN frames (classic and CAN FD) as arrays: the unit that sources hand to the
+pipeline.
 
 Per-frame Python objects are too slow for a replay at 100x real time, so every source
 (log file, SocketCAN) hands over frames in batches of parallel numpy arrays.
@@ -8,6 +9,15 @@ id as is (0..0x7FF), a 29-bit (extended) frame's id with CAN_EFF_FLAG set. The t
 are different frames on the bus, even with the same number: another ECU's extended
 0x0000060A is not the radar's 11-bit 0x60A, and without the flag the two would look the
 same. A value > 0x7FF without the flag never occurs in a batch (no 11-bit frame has it).
+
+CAN FD frames carry up to 64 bytes: a batch that holds one with more than 8 has ``data`` 64
+bytes wide, else 8 (classic logs stay as compact as they were). ``fd`` marks the CAN FD
+frames (a 3-byte frame may be either; candump writes the two as ``#`` and ``##``).
+
+``channel``: the bus each frame came from, an index into ``channels`` (candump -L's
+interface name in a log file, python-can's channel live). Several radars with the same ids
+on several buses are several sensors only by it. A source that does not know the bus gives
+one unnamed channel ``""``.
 """
 
 from __future__ import annotations
@@ -20,6 +30,10 @@ import numpy as np
 CAN_EFF_FLAG = 0x80000000  # set in can_id: a 29-bit (extended) frame
 CAN_EFF_MASK = 0x1FFFFFFF
 CAN_SFF_MASK = 0x7FF
+CLASSIC_BYTES = 8  # payload of a classic CAN frame
+FD_BYTES = 64  # payload of a CAN FD frame
+# The payload lengths a CAN FD frame can have (DLC 9..15 code 12, 16, 20, 24, 32, 48, 64).
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 
 def frame_key(arbitration_id: int, extended: bool) -> int:
@@ -46,15 +60,44 @@ def format_key(can_id: int) -> str:
     return f"{ident:08X}" if ext else f"{ident:03X}"
 
 
+def _pad(data: np.ndarray, width: int) -> np.ndarray:
+    if data.shape[1] >= width:
+        return data
+    out = np.zeros((data.shape[0], width), np.uint8)
+    out[:, : data.shape[1]] = data
+    return out
+
+
 @dataclass(frozen=True)
 class FrameBatch:
     t: np.ndarray  # float64 [n], receive time, seconds since the epoch (host clock)
     can_id: np.ndarray  # uint32 [n], 11-bit id, or 29-bit id | CAN_EFF_FLAG
-    dlc: np.ndarray  # uint8 [n], number of data bytes (0..8)
-    data: np.ndarray  # uint8 [n, 8], payload, zero padded past dlc
+    dlc: np.ndarray  # uint8 [n], number of data bytes (0..8, CAN FD 0..64)
+    data: np.ndarray  # uint8 [n, 8] (or [n, 64] with CAN FD frames), zero padded past dlc
+    channel: np.ndarray | None = None  # int16 [n], index into channels (None: all 0)
+    channels: tuple[str, ...] = ("",)  # the buses' names; "" an unnamed one
+    fd: np.ndarray | None = None  # bool [n], a CAN FD frame (None: all classic)
+
+    def __post_init__(self) -> None:
+        n = self.t.shape[0]
+        if self.channel is None:
+            object.__setattr__(self, "channel", np.zeros(n, np.int16))
+        if self.fd is None:
+            object.__setattr__(self, "fd", np.zeros(n, bool))
+        if not self.channels:
+            object.__setattr__(self, "channels", ("",))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+    @property
+    def width(self) -> int:
+        """Bytes per payload row: 8, or 64 when the batch holds CAN FD frames."""
+        return int(self.data.shape[1])
+
+    def channel_names(self) -> np.ndarray:
+        """The channel name of every frame (an object array; for reports, not hot paths)."""
+        return np.array(self.channels, dtype=object)[self.channel]
 
     @staticmethod
     def empty() -> FrameBatch:
@@ -62,23 +105,48 @@ class FrameBatch:
             t=np.empty(0, np.float64),
             can_id=np.empty(0, np.uint32),
             dlc=np.empty(0, np.uint8),
-            data=np.empty((0, 8), np.uint8),
+            data=np.empty((0, CLASSIC_BYTES), np.uint8),
         )
 
     @staticmethod
     def from_lists(
-        t: list[float], can_id: list[int], payloads: list[bytes | bytearray]
+        t: list[float],
+        can_id: list[int],
+        payloads: list[bytes | bytearray],
+        channel: str | list[str] = "",
+        fd: list[bool] | None = None,
     ) -> FrameBatch:
+        """``channel``: one name for all frames, or one per frame."""
         n = len(t)
-        data = np.zeros((n, 8), np.uint8)
+        width = FD_BYTES if any(len(p) > CLASSIC_BYTES for p in payloads) else CLASSIC_BYTES
+        data = np.zeros((n, width), np.uint8)
         dlc = np.zeros(n, np.uint8)
         for i, p in enumerate(payloads):
-            k = min(len(p), 8)
+            k = min(len(p), width)
             dlc[i] = k
             if k:
                 data[i, :k] = np.frombuffer(bytes(p[:k]), np.uint8)
+        if isinstance(channel, str):
+            names: tuple[str, ...] = (channel,)
+            ch = np.zeros(n, np.int16)
+        else:
+            names_l, ch_l = [], []
+            index: dict[str, int] = {}
+            for c in channel:
+                if c not in index:
+                    index[c] = len(names_l)
+                    names_l.append(c)
+                ch_l.append(index[c])
+            names = tuple(names_l) or ("",)
+            ch = np.array(ch_l, np.int16).reshape(n)
         return FrameBatch(
-            t=np.asarray(t, np.float64), can_id=np.asarray(can_id, np.uint32), dlc=dlc, data=data
+            t=np.asarray(t, np.float64),
+            can_id=np.asarray(can_id, np.uint32),
+            dlc=dlc,
+            data=data,
+            channel=ch,
+            channels=names,
+            fd=None if fd is None else np.asarray(fd, bool).reshape(n),
         )
 
     @staticmethod
@@ -88,12 +156,56 @@ class FrameBatch:
             return FrameBatch.empty()
         if len(batches) == 1:
             return batches[0]
+        width = max(b.width for b in batches)
+        names = batches[0].channels
+        if all(b.channels == names for b in batches):
+            channel = np.concatenate([b.channel for b in batches])
+        else:
+            index: dict[str, int] = {}
+            for b in batches:
+                for c in b.channels:
+                    index.setdefault(c, len(index))
+            names = tuple(index)
+            channel = np.concatenate(
+                [np.array([index[c] for c in b.channels], np.int16)[b.channel] for b in batches]
+            )
         return FrameBatch(
             t=np.concatenate([b.t for b in batches]),
             can_id=np.concatenate([b.can_id for b in batches]),
             dlc=np.concatenate([b.dlc for b in batches]),
-            data=np.concatenate([b.data for b in batches]),
+            data=np.concatenate([_pad(b.data, width) for b in batches]),
+            channel=channel.astype(np.int16),
+            channels=names,
+            fd=np.concatenate([b.fd for b in batches]),
         )
 
+    def canonical(self) -> FrameBatch:
+        """The same frames with a canonical layout: 8 bytes wide unless a frame carries more,
+        and only the channels used, sorted by name. Readers hand out canonical batches, so
+        how a log was cut into blocks never shows in what they give."""
+        data = self.data
+        if data.shape[1] > CLASSIC_BYTES and not (self.dlc > CLASSIC_BYTES).any():
+            data = np.ascontiguousarray(data[:, :CLASSIC_BYTES])
+        used = np.unique(self.channel)
+        names = tuple(self.channels[i] for i in used.tolist())
+        channel, channels = self.channel, self.channels
+        order = sorted(range(len(names)), key=names.__getitem__)
+        if names != self.channels or order != list(range(len(names))):
+            remap = np.zeros(len(self.channels), np.int16)
+            remap[used[order]] = np.arange(len(order), dtype=np.int16)
+            channel = remap[self.channel]
+            channels = tuple(names[i] for i in order) or ("",)
+        if data is self.data and channel is self.channel:
+            return self
+        return FrameBatch(self.t, self.can_id, self.dlc, data, channel, channels, self.fd)
+
     def take(self, idx: np.ndarray | slice) -> FrameBatch:
-        return FrameBatch(self.t[idx], self.can_id[idx], self.dlc[idx], self.data[idx])
+        return FrameBatch(
+            self.t[idx],
+            self.can_id[idx],
+            self.dlc[idx],
+            self.data[idx],
+            self.channel[idx],
+            self.channels,
+            self.fd[idx],
+        )

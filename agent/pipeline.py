@@ -25,13 +25,14 @@ from agent.errors import SkipCounter
 from agent.geo.clock import ClockSync
 from agent.geo.pose import PoseTrack
 from agent.geo.projection import UtmProjection
-from agent.geo.transform import rotate, sensor_to_vehicle, vehicle_to_world
+from agent.geo.transform import sensor_to_vehicle, vehicle_to_world
 from agent.gps.fixes import Fixes
 from agent.gps.nmea import NmeaParser
 from agent.points import ProjectedPoints, Segment
-from agent.radar.decoder import RadarDecoder
+from agent.radar.decoder import BusDecoders
 from agent.radar.detections import Detections
-from agent.radar.profile import load_profile
+from agent.radar.motion import ground_speed, sensor_velocity
+from agent.radar.profile import load_radars
 from agent.segmenter import Segmenter, SegmenterParams
 from agent.vehicle import VehicleConfig
 
@@ -64,8 +65,11 @@ class FrontEnd:
         segmenter_params: SegmenterParams | None = None,
     ):
         self.vehicle = vehicle
-        self.profile = load_profile(vehicle.radar, [s.id for s in vehicle.sensors])
-        self.decoder = RadarDecoder(self.profile)
+        # One profile per CAN bus the sensors name (agent.radar.profile); a bad one stops
+        # us here, naming the vehicle file.
+        self.radars = load_radars(vehicle.radar, vehicle.sensors)
+        self.profile = self.radars.buses[0]
+        self.decoder = BusDecoders(self.radars)
         self.nmea = NmeaParser()
         self.clock = ClockSync()
         self.track = PoseTrack(projection, vehicle.antenna_x_m, vehicle.antenna_y_m)
@@ -204,12 +208,23 @@ class FrontEnd:
             det.dist_long_m, det.dist_lat_m, self._mx[sid], self._my[sid], yaw
         )
         wx, wy = vehicle_to_world(fwd, left, x, y, heading)
-        # A stationary object's relative velocity is minus the sensor's own velocity: adding
-        # the ego velocity (expressed in the sensor frame) back gives the object's speed over
-        # ground. The yaw-rate term (omega x mount) is left out: it matters only in tight
-        # turns, where the segmenter's turn handling already discounts the points.
-        ego_long, ego_lat = rotate(speed, 0.0, -yaw)
-        gs = np.hypot(det.vrel_long_mps + ego_long, det.vrel_lat_mps + ego_lat)
+        # A stationary object's relative velocity is minus the sensor's own velocity over
+        # the ground: adding that back, on whichever components the radar measures (full,
+        # longitudinal, radial...), gives the object's speed over the ground. The yaw-rate
+        # term (omega x mount) is left out: the GPS's heading differences are too noisy for
+        # a yaw rate (with it, twice the lot's points were removed as moving), and it
+        # matters only in tight turns, where the turning filter discounts the points.
+        ego_vx, ego_vy = sensor_velocity(speed, 0.0, self._mx[sid], self._my[sid], yaw)
+        gs, _kind = ground_speed(
+            det.dist_long_m,
+            det.dist_lat_m,
+            det.vrel_long_mps,
+            det.vrel_lat_mps,
+            det.range_rate_mps,
+            det.tangential_mps,
+            ego_vx,
+            ego_vy,
+        )
         self.stats.projected += len(det)
         return ProjectedPoints(
             t=t_gps,

@@ -20,6 +20,9 @@ class SensorMount:
     yaw_deg: float  # boresight, counter-clockwise from forward
     fov_deg: float = 80.0
     range_m: float = 10.0
+    # The CAN bus it is on (candump -L's interface name in a log, the python-can channel
+    # live); None: the one bus of a vehicle whose sensors name none.
+    channel: str | None = None
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,7 @@ class RadarProfileConfig:
     name: str = DEFAULT_PROFILE
     dbc: str | None = None  # path to another DBC (resolved against the vehicle file's folder)
     options: dict = field(default_factory=dict)  # the profile's message and signal names
+    source: str | None = None  # the vehicle file, for error messages about [radar]
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,13 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
         rng = _num(path, s, "range_m", 10.0)
         if not (0 < fov <= 360) or rng <= 0:
             raise InputError(path, f"radar.sensors[{i}]: fov_deg in (0, 360] and range_m > 0")
+        channel = s.get("channel")
+        if channel is not None and (
+            not isinstance(channel, str) or not channel or any(c.isspace() for c in channel)
+        ):
+            raise InputError(
+                path, f"radar.sensors[{i}].channel must be a CAN interface name, not {channel!r}"
+            )
         sensors.append(
             SensorMount(
                 id=sid,
@@ -96,7 +107,16 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
                 yaw_deg=_num(path, s, "yaw_deg", 0.0),
                 fov_deg=fov,
                 range_m=rng,
+                channel=channel,
             )
+        )
+    named = [s for s in sensors if s.channel is not None]
+    if named and len(named) != len(sensors):
+        blind = next(s for s in sensors if s.channel is None)
+        raise InputError(
+            path,
+            f"radar.sensors: sensor {blind.id} names no channel but sensor {named[0].id} names "
+            f"'{named[0].channel}': name the CAN channel of every sensor, or of none",
         )
     dbc = radar.get("dbc")
     if dbc is not None:
@@ -106,7 +126,7 @@ def parse_vehicle(text: str, path: Path | str = "<vehicle>") -> VehicleConfig:
         dbc = str(dbc_path)
     options = {k: v for k, v in radar.items() if k not in ("profile", "dbc", "sensors")}
     profile = RadarProfileConfig(
-        name=str(radar.get("profile", DEFAULT_PROFILE)), dbc=dbc, options=options
+        name=str(radar.get("profile", DEFAULT_PROFILE)), dbc=dbc, options=options, source=str(path)
     )
     return VehicleConfig(
         vehicle_id=vehicle_id,
@@ -137,7 +157,9 @@ def vehicle_to_toml(v: VehicleConfig) -> str:
         f'profile = "{v.radar.name}"',
     ]
     if v.radar.dbc:
-        lines.append(f'dbc = "{v.radar.dbc}"')
+        lines.append(f"dbc = {_toml_value(v.radar.dbc)}")
+    for key, value in (v.radar.options or {}).items():
+        lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
     for s in v.sensors:
         lines += [
             "",
@@ -149,4 +171,25 @@ def vehicle_to_toml(v: VehicleConfig) -> str:
             f"fov_deg = {s.fov_deg!r}",
             f"range_m = {s.range_m!r}",
         ]
+        if s.channel is not None:
+            lines.append(f"channel = {_toml_value(s.channel)}")
     return "\n".join(lines) + "\n"
+
+
+def _toml_key(key: str) -> str:
+    return key if key and all(c.isalnum() or c in "_-" for c in key) else _toml_value(key)
+
+
+def _toml_value(v) -> str:
+    """A profile option's value in TOML (strings, numbers, booleans, lists, tables)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ValueError(f"cannot write {v!r} to a vehicle file")

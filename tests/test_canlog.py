@@ -29,10 +29,12 @@ def _read(path, fast, chunk=65536, skips=None):
 def _assert_same(a: list[FrameBatch], b: list[FrameBatch]) -> None:
     assert [len(x) for x in a] == [len(x) for x in b]
     for x, y in zip(a, b, strict=True):
-        for f in ("t", "can_id", "dlc", "data"):
+        for f in ("t", "can_id", "dlc", "data", "fd"):
             u, v = getattr(x, f), getattr(y, f)
             assert u.dtype == v.dtype, f
             assert np.array_equal(u, v), f
+        assert x.channels == y.channels
+        assert np.array_equal(x.channel, y.channel)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +98,9 @@ DAMAGED = {
     "(1591372012.437406) can0 800#00": canlog.R_DAMAGED,  # 3 digits: 11-bit, but > 0x7FF
     "(1591372012.437407) can0 20000080#0000000000000000": canlog.R_ERROR,
     "(1591372012.437408) can0 60B#R": canlog.R_REMOTE,
-    "(1591372012.437409) can0 60B##1001122": canlog.R_FD,
+    "(1591372012.437409) can0 60B##1001122": None,  # a 3-byte CAN FD frame
+    "(1591372012.437409) can0 60B##100112233445566778899AABBCC": canlog.R_DAMAGED,  # FD 13 B
+    "(1591372012.437409) can0 60B##A0011": canlog.R_DAMAGED,  # flags not a digit
     "(1591372012.437410) can0 60B#5F5F": None,  # truncated at a byte boundary: a 2-byte frame
     "(1591372012.437411) can0 12345678#AA": None,  # extended id
     "(1591372012.4374123456789) can0 123#01": None,  # too many digits for the numpy path

@@ -505,7 +505,7 @@ def test_profile_errors(tmp_path):
         load_profile(RadarProfileConfig(name="generic"), [0])
     with pytest.raises(InputError, match="x_signal"):
         _generic(tmp_path, x_signal=None)
-    with pytest.raises(InputError, match="several sensors"):
+    with pytest.raises(InputError, match="sensors 0, 1 on one bus"):
         p = tmp_path / "toy.dbc"
         load_profile(
             RadarProfileConfig(

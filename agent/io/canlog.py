@@ -5,8 +5,13 @@ files: python-can's CanutilsLogReader raises ValueError on the first damaged lin
 the whole iteration, which would throw away a trip for one truncated line. A line filter sits
 in front of it and checks every line against the candump grammar; damaged lines are counted
 with their "path:line" and left out, so python-can only sees lines it can parse. The filter
-also takes out error frames, remote frames and CAN FD frames (counted), which have no place
-in a FrameBatch of classic data frames.
+also takes out error frames and remote frames (counted), which carry no data. CAN FD frames
+(candump's ``ID##F<data>``, up to 64 bytes) are data: a batch holding one with more than 8
+bytes is 64 bytes wide (agent.can_frames); an FD line whose length no CAN FD frame has is
+damaged.
+
+Every frame keeps the interface name of its line (candump -L's second field) as its channel,
+so a log of several buses keeps them apart.
 
 ``read_can_log(path, skips, fast=True)`` reads candump files with numpy instead of
 python-can (about 20x faster, for replays); it gives the same batches and the same skip
@@ -30,13 +35,20 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_SFF_MASK, FrameBatch, frame_key
+from agent.can_frames import (
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_SFF_MASK,
+    FD_BYTES,
+    FD_LENGTHS,
+    FrameBatch,
+    frame_key,
+)
 from agent.errors import InputError, SkipCounter
 
 R_DAMAGED = "damaged candump line"
 R_ERROR = "CAN error frame"
 R_REMOTE = "CAN remote frame"
-R_FD = "CAN FD frame"
 R_EMPTY = "empty file"
 R_UNREADABLE = "unreadable rest of log file"
 
@@ -82,10 +94,11 @@ def _open_binary(path: Path):
 
 
 class CandumpLineFilter:
-    """A text file-like that passes only well-formed classic candump data-frame lines.
+    """A text file-like that passes only well-formed candump data-frame lines (classic and
+    CAN FD).
 
-    python-can iterates over it as over a file. Damaged lines, error, remote and FD frames
-    are counted in ``skips`` (damaged ones with "path:line") and never reach python-can.
+    python-can iterates over it as over a file. Damaged lines, error and remote frames are
+    counted in ``skips`` (damaged ones with "path:line") and never reach python-can.
     """
 
     def __init__(self, f, path: Path | str, skips: SkipCounter):
@@ -125,7 +138,8 @@ def _lines_until_error(f, path: str, skips: SkipCounter):
 
 
 def classify_candump_line(s: str) -> str | None:
-    """None for a classic data-frame line python-can can parse, else the skip reason."""
+    """None for a data-frame line (classic or CAN FD) python-can can parse, else the skip
+    reason."""
     m = _LINE.fullmatch(s)
     if m is None:
         return R_DAMAGED
@@ -137,9 +151,26 @@ def classify_candump_line(s: str) -> str | None:
         return R_DAMAGED
     if data[:1] in ("R", "r"):
         return R_REMOTE
-    if data[:1] == "#":
-        return R_FD
+    # CAN FD: python-can reads the flags as a decimal digit; a length no FD frame has is damage
+    if data[:1] == "#" and (not data[1].isdigit() or (len(data) - 2) // 2 not in FD_LENGTHS):
+        return R_DAMAGED
     return None
+
+
+def _parse_line(s: str) -> tuple[float, int, bytes, str, bool]:
+    """(t, FrameBatch id, payload, interface, CAN FD) of a line classify_candump_line took."""
+    m = _LINE.fullmatch(s)
+    data = m.group("data")
+    fd = data[:1] == "#"
+    ident = m.group("id")
+    payload = bytes.fromhex(data[2:] if fd else data)
+    return (
+        float(m.group("ts")),
+        frame_key(int(ident, 16), len(ident) == 8),
+        payload,
+        m.group("iface"),
+        fd,
+    )
 
 
 def read_can_log(
@@ -225,9 +256,9 @@ def _other_messages(reader, path: Path, skips: SkipCounter):
 def _messages_to_batches(msgs, skips: SkipCounter, block: int, path: Path):
     ts: list[float] = []
     ids: list[int] = []
-    dlcs: list[int] = []
     payloads: list[bytes] = []
-    pad = bytes(8)
+    chans: list[str] = []
+    fds: list[bool] = []
     for msg in msgs:
         if msg.is_error_frame:
             skips.skip(R_ERROR, str(path))
@@ -235,28 +266,16 @@ def _messages_to_batches(msgs, skips: SkipCounter, block: int, path: Path):
         if msg.is_remote_frame:
             skips.skip(R_REMOTE, str(path))
             continue
-        if msg.is_fd or len(msg.data) > 8:
-            skips.skip(R_FD, str(path))
-            continue
-        d = bytes(msg.data)
         ts.append(msg.timestamp)
         ids.append(frame_key(msg.arbitration_id, msg.is_extended_id))
-        dlcs.append(len(d))
-        payloads.append((d + pad)[:8])
+        payloads.append(bytes(msg.data))
+        chans.append("" if msg.channel is None else str(msg.channel))
+        fds.append(bool(msg.is_fd))
         if len(ts) >= block:
-            yield _batch(ts, ids, dlcs, payloads)
-            ts, ids, dlcs, payloads = [], [], [], []
+            yield FrameBatch.from_lists(ts, ids, payloads, chans, fds)
+            ts, ids, payloads, chans, fds = [], [], [], [], []
     if ts:
-        yield _batch(ts, ids, dlcs, payloads)
-
-
-def _batch(ts, ids, dlcs, payloads) -> FrameBatch:
-    return FrameBatch(
-        t=np.array(ts, np.float64),
-        can_id=np.array(ids, np.uint32),
-        dlc=np.array(dlcs, np.uint8),
-        data=np.frombuffer(b"".join(payloads), np.uint8).reshape(-1, 8).copy(),
-    )
+        yield FrameBatch.from_lists(ts, ids, payloads, chans, fds)
 
 
 def _rebatch(batches: Iterator[FrameBatch], chunk: int) -> Iterator[FrameBatch]:
@@ -273,12 +292,12 @@ def _rebatch(batches: Iterator[FrameBatch], chunk: int) -> Iterator[FrameBatch]:
         allb = FrameBatch.concat(pending)
         n_full = (len(allb) // chunk) * chunk
         for i in range(0, n_full, chunk):
-            yield allb.take(slice(i, i + chunk))
+            yield allb.take(slice(i, i + chunk)).canonical()
         rest = allb.take(slice(n_full, None))
         pending = [rest] if len(rest) else []
         n_pending = len(rest)
     if n_pending:
-        yield FrameBatch.concat(pending)
+        yield FrameBatch.concat(pending).canonical()
 
 
 # --- numpy path (candump only) --------------------------------------------------------------
@@ -362,9 +381,90 @@ def _read_candump_numpy(path: Path, skips: SkipCounter) -> Iterator[FrameBatch]:
 _MIN_FAST_GROUP = 16  # fewer lines of one length than this: the general parser takes them
 
 
+def _channel_name(raw: bytes | str) -> str:
+    """An interface name as python-can's candump reader gives it (an all-digit one is read
+    as a number: "007" is channel 7)."""
+    name = raw.decode("ascii", "replace") if isinstance(raw, bytes) else raw
+    return str(int(name)) if name.isdigit() else name
+
+
+class _Block:
+    """The frames of a block's lines as they are parsed: row i for line i."""
+
+    def __init__(self, n: int):
+        self.t = np.zeros(n)
+        self.id = np.zeros(n, np.int64)
+        self.dlc = np.zeros(n, np.int64)
+        self.data = np.zeros((n, 8), np.uint8)
+        self.fd = np.zeros(n, bool)
+        self.ch = np.zeros(n, np.int16)
+        self.names: dict[str, int] = {}
+        self.done = np.zeros(n, bool)
+
+    def widen(self) -> None:
+        if self.data.shape[1] < FD_BYTES:
+            wide = np.zeros((self.data.shape[0], FD_BYTES), np.uint8)
+            wide[:, :8] = self.data
+            self.data = wide
+
+    def code(self, name: str) -> int:
+        return self.names.setdefault(name, len(self.names))
+
+    def codes(self, iface: np.ndarray) -> np.ndarray:
+        """Channel codes of rows of interface-name bytes (k, L)."""
+        k, width = iface.shape
+        if k == 0:
+            return np.zeros(0, np.int16)
+        if (iface == iface[0]).all():  # one bus: the common case
+            return np.full(k, self.code(_channel_name(iface[0].tobytes())), np.int16)
+        # Names as numbers (8 bytes each, big-endian, so equal names give equal keys).
+        cells = np.zeros((k, -(-width // 8) * 8), np.uint8)
+        cells[:, :width] = iface
+        keys = cells.view(">u8")
+        key = keys[:, 0].astype(np.uint64)
+        if keys.shape[1] > 1:  # longer names than 8 bytes: fold the rest in, exactly
+            _, key = np.unique(keys, axis=0, return_inverse=True)
+        uniq, first, inv = np.unique(key, return_index=True, return_inverse=True)
+        table = np.array(
+            [self.code(_channel_name(iface[i].tobytes())) for i in first.tolist()], np.int16
+        )
+        return table[inv.reshape(-1)]
+
+    def put(self, rows: np.ndarray, t, ids, dlc, data, fd, ch) -> None:
+        if data.shape[1] > self.data.shape[1]:
+            self.widen()
+        self.t[rows], self.id[rows], self.dlc[rows] = t, ids, dlc
+        self.data[rows, : data.shape[1]] = data
+        self.fd[rows], self.ch[rows] = fd, ch
+        self.done[rows] = True
+
+    def put_line(self, i: int, s: str) -> None:
+        t, key, payload, iface, fd = _parse_line(s)
+        if len(payload) > 8:
+            self.widen()
+        self.t[i], self.id[i], self.dlc[i], self.fd[i] = t, key, len(payload), fd
+        self.data[i, :] = 0
+        self.data[i, : len(payload)] = np.frombuffer(payload, np.uint8)
+        self.ch[i] = self.code(_channel_name(iface))
+        self.done[i] = True
+
+    def batch(self) -> FrameBatch:
+        keep = np.flatnonzero(self.done)
+        names = tuple(sorted(self.names, key=self.names.__getitem__)) or ("",)
+        return FrameBatch(
+            t=self.t[keep],
+            can_id=self.id[keep].astype(np.uint32),
+            dlc=self.dlc[keep].astype(np.uint8),
+            data=self.data[keep],
+            channel=self.ch[keep],
+            channels=names,
+            fd=self.fd[keep],
+        )
+
+
 def _layout(line: bytes) -> dict | None:
-    """The column layout of a classic candump data-frame line, or None if it is not one
-    of the plain form (single spaces, no direction flag, no trailing whitespace)."""
+    """The column layout of a candump data-frame line (classic or CAN FD), or None if it is
+    not one of the plain form (single spaces, no direction flag, no trailing whitespace)."""
     if line[:1] != b"(":
         return None
     close = line.find(b")")
@@ -380,13 +480,16 @@ def _layout(line: bytes) -> dict | None:
     sp2 = line.find(b" ", close + 2)
     if sp2 <= close + 2:
         return None
-    iface = line[close + 2 : sp2]
-    if any(c in iface for c in b"\t\r\x0b\x0c"):
-        return None
     hashp = line.find(b"#", sp2 + 1)
+    if hashp < 0:
+        return None
     id_len = hashp - sp2 - 1
-    data_len = len(line) - hashp - 1
-    if hashp < 0 or id_len not in (3, 8) or not 0 <= data_len <= 16 or data_len % 2:
+    fd = line[hashp + 1 : hashp + 2] == b"#"
+    first = hashp + 3 if fd else hashp + 1
+    data_len = len(line) - first
+    if id_len not in (3, 8) or data_len < 0 or data_len % 2:
+        return None
+    if not (data_len // 2 in FD_LENGTHS if fd else data_len <= 16):
         return None
     ts_cols = [1 + i for i in range(len(ts)) if i != dot]
     return {
@@ -395,21 +498,26 @@ def _layout(line: bytes) -> dict | None:
         "frac": len(ts) - dot - 1 if dot >= 0 else 0,
         "ts_cols": np.array(ts_cols),
         "pow10": 10 ** np.arange(len(ts_cols) - 1, -1, -1, dtype=np.int64),
-        "iface": np.frombuffer(iface, np.uint8),
         "sp2": sp2,
         "hash": hashp,
+        "fd": fd,
         "id_cols": np.arange(sp2 + 1, hashp),
         "pow16": 16 ** np.arange(id_len - 1, -1, -1, dtype=np.int64),
-        "data_cols": np.arange(hashp + 1, len(line)),
+        "data_cols": np.arange(first, len(line)),
     }
 
 
 def _parse_layout(lay: dict, M: np.ndarray):
-    """(ok, t, id, data (k, 8)) of the lines M (k, L) for a layout; ok: the line fits it."""
-    c, sp2 = lay["close"], lay["sp2"]
+    """(ok, t, id, data (k, 8 or 64), interface bytes (k, L)) of the lines M (k, L) for a
+    layout; ok: the line fits it."""
+    c, sp2, h = lay["close"], lay["sp2"], lay["hash"]
     ok = (M[:, 0] == 40) & (M[:, c] == 41) & (M[:, c + 1] == 32) & (M[:, sp2] == 32)
-    ok &= M[:, lay["hash"]] == 35
-    ok &= (M[:, c + 2 : sp2] == lay["iface"]).all(axis=1)
+    ok &= M[:, h] == 35
+    if lay["fd"]:
+        # "##" and the flags: python-can reads them as a decimal digit
+        ok &= (M[:, h + 1] == 35) & (_DIGIT[M[:, h + 2]] >= 0)
+    iface = M[:, c + 2 : sp2]
+    ok &= ((iface > 32) & (iface < 127)).all(axis=1)  # printable, no blanks
     if lay["dot"] is not None:
         ok &= M[:, lay["dot"]] == 46
     dig = _DIGIT[M[:, lay["ts_cols"]]]
@@ -426,13 +534,13 @@ def _parse_layout(lay: dict, M: np.ndarray):
         ok &= id_val <= CAN_SFF_MASK  # no 11-bit frame: the general parser counts it
     hd = _HEX[M[:, lay["data_cols"]]].astype(np.int16)
     ok &= (hd >= 0).all(axis=1)
-    data = np.zeros((M.shape[0], 8), np.uint8)
     nb = hd.shape[1] // 2
+    data = np.zeros((M.shape[0], 8 if nb <= 8 else FD_BYTES), np.uint8)
     if nb:
         data[:, :nb] = ((hd[:, 0::2] * 16 + hd[:, 1::2]) & 0xFF).astype(np.uint8)
     # The same expression as the general parser: one correctly rounded division.
     t = mantissa.astype(np.float64) / (10.0 ** lay["frac"])
-    return ok, t, id_val, data
+    return ok, t, id_val, data, iface
 
 
 def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
@@ -447,11 +555,7 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
     lens = ends - starts
-    t_all = np.zeros(n)
-    id_all = np.zeros(n, np.int64)
-    dlc_all = np.zeros(n, np.int64)
-    data_all = np.zeros((n, 8), np.uint8)
-    done = np.zeros(n, bool)
+    out = _Block(n)
     uniq, counts = np.unique(lens, return_counts=True)
     for L, cnt in zip(uniq.tolist(), counts.tolist(), strict=True):
         if cnt < _MIN_FAST_GROUP or L < 8:
@@ -459,7 +563,7 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
         rows = np.flatnonzero(lens == L)
         M = arr[starts[rows][:, None] + np.arange(L)]
         left = np.ones(rows.size, bool)
-        for _ in range(4):  # a few layouts per length (two interfaces, 3- and 8-digit ids)
+        for _ in range(4):  # a few layouts per length (3- and 8-digit ids, classic and FD)
             cand = np.flatnonzero(left)
             if cand.size < _MIN_FAST_GROUP:
                 break
@@ -467,33 +571,22 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
             if lay is None:
                 left[cand[0]] = False  # not the plain form: the general parser's
                 continue
-            ok, t, iv, data = _parse_layout(lay, M[cand])
+            ok, t, iv, data, iface = _parse_layout(lay, M[cand])
             hit = cand[ok]
-            r = rows[hit]
-            t_all[r], id_all[r], data_all[r] = t[ok], iv[ok], data[ok]
-            dlc_all[r] = len(lay["data_cols"]) // 2
-            done[r] = True
+            out.put(
+                rows[hit], t[ok], iv[ok], len(lay["data_cols"]) // 2, data[ok], lay["fd"],
+                out.codes(iface[ok]),
+            )  # fmt: skip
             left[hit] = False
             left[cand[0]] = False  # never the same first line twice
-    rest = np.flatnonzero(~done)
-    n_nonblank = int(done.sum())
+    rest = np.flatnonzero(~out.done)
+    n_nonblank = int(out.done.sum())
     if rest.size:
         lines = [
             block[a:b] for a, b in zip(starts[rest].tolist(), ends[rest].tolist(), strict=True)
         ]
-        idx, t, ids, dlc, data, n_ne = _parse_general(lines, line_base + rest + 1, path, skips)
-        r = rest[idx]
-        t_all[r], id_all[r], dlc_all[r], data_all[r] = t, ids, dlc, data
-        done[r] = True
-        n_nonblank += n_ne
-    keep = np.flatnonzero(done)
-    batch = FrameBatch(
-        t=t_all[keep],
-        can_id=id_all[keep].astype(np.uint32),
-        dlc=dlc_all[keep].astype(np.uint8),
-        data=data_all[keep],
-    )
-    return batch, n_nonblank, n
+        n_nonblank += _parse_general(lines, rest, line_base + rest + 1, path, skips, out)
+    return out.batch(), n_nonblank, n
 
 
 # -- the general parser ----------------------------------------------------------------------
@@ -504,14 +597,17 @@ def _parse_lines(lines: list[bytes], line_base: int, path: Path, skips: SkipCoun
     n = len(lines)
     if n == 0:
         return FrameBatch.empty(), 0
-    idx, t, ids, dlc, data, n_ne = _parse_general(lines, line_base + np.arange(n) + 1, path, skips)
-    batch = FrameBatch(t=t, can_id=ids.astype(np.uint32), dlc=dlc.astype(np.uint8), data=data)
-    return batch, n_ne
+    out = _Block(n)
+    n_ne = _parse_general(lines, np.arange(n), line_base + np.arange(n) + 1, path, skips, out)
+    return out.batch(), n_ne
 
 
-def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: SkipCounter):
-    """Any lines: (indices of the frames kept, their t, id, dlc, data, non-blank lines);
-    ``numbers`` are the lines' numbers in the file, for the skip reports."""
+def _parse_general(
+    lines: list[bytes], rows: np.ndarray, numbers: np.ndarray, path, skips, out: _Block
+) -> int:
+    """Any lines, into rows ``rows`` of ``out``; returns the number of non-blank lines.
+    ``numbers`` are the lines' numbers in the file, for the skip reports. Classic frames
+    are parsed vectorized; CAN FD frames and anything unusual one by one."""
     n = len(lines)
     arr = np.array(lines)  # S<longest line>
     # One spare NUL column at the end (W): clipped indices land there. Lines longer than
@@ -528,21 +624,24 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
     close = np.argmax(u == ord(")"), axis=1)
     hashp = np.argmax(u == ord("#"), axis=1)
     sp1 = close + 1
-    rows = np.arange(n)
+    idx = np.arange(n)
     ok &= (close > 1) & (hashp > close)
-    ok &= u[rows, np.minimum(sp1, W)] == ord(" ")
+    ok &= u[idx, np.minimum(sp1, W)] == ord(" ")
     # iface: from sp1+1 up to the next space; id: from there+1 to '#'.
     is_sp = u == ord(" ")
     col = np.arange(W + 1)
     after1 = is_sp & (col[None, :] > sp1[:, None] + 1)
     sp2 = np.argmax(after1, axis=1)
-    ok &= after1[rows, sp2] & (sp2 < hashp)
+    ok &= after1[idx, sp2] & (sp2 < hashp)
     id_len = hashp - sp2 - 1
     ok &= (id_len == 3) | (id_len == 8)
     # No other spaces between the second space and the end ("ID#DATA" only, no " R"/" T").
     ok &= ~(is_sp & (col[None, :] > sp2[:, None]) & (col[None, :] < last[:, None])).any(1)
     data_len = last - hashp - 1
     ok &= (data_len >= 0) & (data_len <= 16) & (data_len % 2 == 0)
+    # The interface name: printable, no tabs (they would make it another field).
+    in_if = (col[None, :] > sp1[:, None]) & (col[None, :] < sp2[:, None])
+    ok &= ~(in_if & ((u <= 32) | (u >= 127))).any(1)
 
     # Timestamp "digits[.digits]": exact as float(text) when the digits fit in 2**53.
     ts_len = close - 1
@@ -574,7 +673,7 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
     for j in range(8):
         c = np.minimum(sp2 + 1 + j, W)
         take = ok & (j < id_len)
-        h = hx[rows, c].astype(np.int64)
+        h = hx[idx, c].astype(np.int64)
         ok &= ~take | (h >= 0)
         id_val = np.where(take, id_val * 16 + h, id_val)
     ok &= (id_val & CAN_ERR_FLAG) == 0
@@ -585,29 +684,26 @@ def _parse_general(lines: list[bytes], numbers: np.ndarray, path: Path, skips: S
         c0 = np.minimum(hashp + 1 + 2 * b, W)
         c1 = np.minimum(c0 + 1, W)
         take = ok & (2 * b < data_len)
-        h0, h1 = hx[rows, c0].astype(np.int16), hx[rows, c1].astype(np.int16)
+        h0, h1 = hx[idx, c0].astype(np.int16), hx[idx, c1].astype(np.int16)
         ok &= ~take | ((h0 >= 0) & (h1 >= 0))
         data[:, b] = np.where(take, (h0 * 16 + h1) & 0xFF, 0).astype(np.uint8)
 
     fast_ok = ok & exact
-    slow = np.flatnonzero(~fast_ok & ~blank)
-    t_all, id_all, dlc_all, data_all = t, id_val, data_len // 2, data
-    keep = fast_ok.copy()
-    if slow.size:
-        # Lines the vectorized parser does not take (rare): check them one by one exactly as
-        # the python-can path does; valid ones (e.g. > 15 timestamp digits) are parsed in Python.
-        for i in slow.tolist():
-            s = lines[i].decode("ascii", "replace").strip()
-            reason = classify_candump_line(s)
-            if reason is not None:
-                skips.skip(reason, f"{path}:{int(numbers[i])}")
-                continue
-            m = _LINE.fullmatch(s)
-            t_all[i] = float(m.group("ts"))
-            id_all[i] = frame_key(int(m.group("id"), 16), len(m.group("id")) == 8)
-            d = bytes.fromhex(m.group("data"))
-            dlc_all[i] = len(d)
-            data_all[i] = np.frombuffer(d + bytes(8 - len(d)), np.uint8)
-            keep[i] = True
-    idx = np.flatnonzero(keep)
-    return idx, t_all[idx], id_all[idx], dlc_all[idx], data_all[idx], int((~blank).sum())
+    good = np.flatnonzero(fast_ok)
+    if good.size:
+        names = [
+            lines[i][a + 1 : b]
+            for i, a, b in zip(good.tolist(), sp1[good].tolist(), sp2[good].tolist(), strict=True)
+        ]
+        ch = np.array([out.code(_channel_name(x)) for x in names], np.int16)
+        out.put(rows[good], t[good], id_val[good], data_len[good] // 2, data[good], False, ch)
+    # Lines the vectorized parser does not take (CAN FD frames, > 15 timestamp digits, the
+    # damaged ones): checked one by one exactly as the python-can path does.
+    for i in np.flatnonzero(~fast_ok & ~blank).tolist():
+        s = lines[i].decode("ascii", "replace").strip()
+        reason = classify_candump_line(s)
+        if reason is not None:
+            skips.skip(reason, f"{path}:{int(numbers[i])}")
+            continue
+        out.put_line(int(rows[i]), s)
+    return int((~blank).sum())

@@ -12,6 +12,11 @@ Bit numbering (as in DBC files):
 Reading the 8 bytes as one big-endian word makes a Motorola signal a contiguous run of bits
 (its LSB sits at word bit ``(7 - start // 8) * 8 + start % 8 - length + 1``); reading them as
 one little-endian word does the same for an Intel signal (its LSB is word bit ``start``).
+
+CAN FD payloads (up to 64 bytes): a signal that does not lie within the first 8 bytes is read
+from the 8 bytes that start at its first byte (``byte_offset``: the byte of its LSB for
+Intel, of its MSB for Motorola), with the same rules within that word. Signals in the first
+8 bytes keep offset 0, so a classic message's signals still share one word per byte order.
 """
 
 from __future__ import annotations
@@ -43,8 +48,8 @@ class BitField:
     def __post_init__(self) -> None:
         if not 1 <= self.length <= 64:
             raise ValueError(f"{self.name}: length {self.length} not in 1..64")
-        if self.lsb < 0 or self.lsb + self.length > 64:
-            raise ValueError(f"{self.name}: does not fit in 8 bytes")
+        if self.start < 0 or self.lsb < 0 or self.lsb + self.length > 64:
+            raise ValueError(f"{self.name}: does not fit in 8 bytes from its first byte")
 
     @staticmethod
     def from_signal(sig) -> BitField:
@@ -64,18 +69,32 @@ class BitField:
         )
 
     @property
-    def lsb(self) -> int:
-        """Bit index of the signal's LSB in the 64-bit word (big- or little-endian read)."""
+    def byte_offset(self) -> int:
+        """The payload byte where the signal's 8-byte word starts: 0 when the signal lies
+        within the first 8 bytes (every classic signal), else its first byte."""
         if self.big_endian:
-            return (7 - self.start // 8) * 8 + self.start % 8 - self.length + 1
-        return self.start
+            in_first = self.start // 8 <= 7 and (7 - self.start // 8) * 8 + self.start % 8 >= (
+                self.length - 1
+            )
+        else:
+            in_first = self.start + self.length <= 64
+        return 0 if in_first else self.start // 8
+
+    @property
+    def lsb(self) -> int:
+        """Bit index of the signal's LSB in its 64-bit word (big- or little-endian read of
+        the 8 bytes from ``byte_offset``)."""
+        byte = self.start // 8 - self.byte_offset
+        if self.big_endian:
+            return (7 - byte) * 8 + self.start % 8 - self.length + 1
+        return byte * 8 + self.start % 8
 
     @property
     def n_bytes(self) -> int:
         """The payload length a frame needs to carry this signal completely."""
         if self.big_endian:
             # The LSB's byte, counted from the front of the payload.
-            return 8 - self.lsb // 8
+            return self.byte_offset + 8 - self.lsb // 8
         return (self.start + self.length - 1) // 8 + 1
 
     @property
@@ -92,7 +111,7 @@ class BitField:
 
     def raw(self, data: np.ndarray) -> np.ndarray:
         """Raw integer values (int64; two's complement applied for signed signals)."""
-        return self.raw_from_word(_word(data, self.big_endian))
+        return self.raw_from_word(_word(data, self.big_endian, self.byte_offset))
 
     def raw_from_word(self, word: np.ndarray) -> np.ndarray:
         u = (word >> np.uint64(self.lsb)) & self.mask
@@ -122,10 +141,17 @@ class BitField:
         return np.clip(r, self.raw_min, self.raw_max).astype(np.int64)
 
 
-def _word(data: np.ndarray, big_endian: bool) -> np.ndarray:
-    d = np.ascontiguousarray(data, dtype=np.uint8)
-    if d.ndim != 2 or d.shape[1] != 8:
-        raise ValueError(f"payloads must be uint8 [n, 8], not {d.shape}")
+def _word(data: np.ndarray, big_endian: bool, offset: int = 0) -> np.ndarray:
+    """The 8 bytes from ``offset`` of each payload row as one 64-bit word (rows shorter than
+    that read as zero-padded)."""
+    d = np.asarray(data, dtype=np.uint8)
+    if d.ndim != 2 or d.shape[1] < 8:
+        raise ValueError(f"payloads must be uint8 [n, >=8], not {d.shape}")
+    if offset + 8 > d.shape[1]:
+        pad = np.zeros((d.shape[0], offset + 8), np.uint8)
+        pad[:, : d.shape[1]] = d
+        d = pad
+    d = np.ascontiguousarray(d[:, offset : offset + 8])
     return d.view(">u8" if big_endian else "<u8")[:, 0].astype(np.uint64)
 
 
@@ -166,15 +192,21 @@ class MessageLayout:
         """Bytes a frame must carry so that every signal is complete."""
         return max((f.n_bytes for f in self.fields.values()), default=0)
 
+    @property
+    def width(self) -> int:
+        """Bytes of a payload row for this message: 8 (classic) or 64 (CAN FD)."""
+        return 8 if self.length <= 8 else 64
+
     def raw(self, data: np.ndarray, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         names = list(self.fields) if names is None else list(names)
-        words: dict[bool, np.ndarray] = {}
+        words: dict[tuple[bool, int], np.ndarray] = {}
         out = {}
         for n in names:
             f = self.fields[n]
-            if f.big_endian not in words:
-                words[f.big_endian] = _word(data, f.big_endian)
-            out[n] = f.raw_from_word(words[f.big_endian])
+            key = (f.big_endian, f.byte_offset)
+            if key not in words:
+                words[key] = _word(data, f.big_endian, f.byte_offset)
+            out[n] = f.raw_from_word(words[key])
         return out
 
     def decode(self, data: np.ndarray, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -182,7 +214,8 @@ class MessageLayout:
         return {n: self.fields[n].to_physical(r) for n, r in self.raw(data, names).items()}
 
     def pack_raw(self, raw: Mapping[str, np.ndarray | int], n: int | None = None) -> np.ndarray:
-        """Packs raw integer values (arrays of n, or scalars) into uint8 [n, 8] payloads.
+        """Packs raw integer values (arrays of n, or scalars) into uint8 [n, width] payloads
+        (width 8, or 64 for a CAN FD message).
 
         Signals not named are 0. Values are masked to the signal's width (two's complement
         for negative values of signed signals).
@@ -190,15 +223,21 @@ class MessageLayout:
         if n is None:
             sizes = [np.size(v) for v in raw.values() if np.ndim(v) > 0]
             n = sizes[0] if sizes else 1
-        words = {True: np.zeros(n, np.uint64), False: np.zeros(n, np.uint64)}
+        words: dict[tuple[bool, int], np.ndarray] = {}
         for name, value in raw.items():
             f = self.fields[name]
             v = np.broadcast_to(np.asarray(value, np.int64), (n,))
             u = v.astype(np.uint64) & f.mask  # astype wraps negatives: two's complement
-            words[f.big_endian] |= u << np.uint64(f.lsb)
-        be = words[True].astype(">u8").view(np.uint8).reshape(n, 8)
-        le = words[False].astype("<u8").view(np.uint8).reshape(n, 8)
-        return be | le
+            key = (f.big_endian, f.byte_offset)
+            if key not in words:
+                words[key] = np.zeros(n, np.uint64)
+            words[key] |= u << np.uint64(f.lsb)
+        out = np.zeros((n, max(self.width, 8)), np.uint8)
+        for (big, off), w in words.items():
+            b = w.astype(">u8" if big else "<u8").view(np.uint8).reshape(n, 8)
+            stop = min(off + 8, out.shape[1])
+            out[:, off:stop] |= b[:, : stop - off]
+        return out
 
     def pack(self, physical: Mapping[str, np.ndarray | float], n: int | None = None) -> np.ndarray:
         """Packs physical values (scaled, rounded, clipped to the DBC range) into [n, 8]."""

@@ -28,7 +28,19 @@ Continental object list (profile ``conti-ars-srr``)
 Generic profiles (one object per frame, no status frame)
     A cycle is a burst of one sensor's object frames: it ends at the first frame of any id
     whose time differs by more than ``cycle_gap_s`` from the sensor's last object frame.
-    Detection time: the first frame's receive time.
+    Detection time: the first frame's receive time. Frames of empty slots (``valid_signal``)
+    take part in the timing of the cycle and nothing else: they are dropped before any
+    per-object work, so a radar that sends every slot every cycle costs little more than
+    one that sends only its objects. Quality frames are joined to the object of their slot
+    in the same cycle.
+
+Point profiles (``mando-corner``)
+    A cycle opens at a sensor's metadata frame and closes at its CRC frame; its point
+    frames are the ones between. The CRC-16 is checked over the metadata and point frames'
+    payloads; a cycle whose CRC fails, that is cut short by the next metadata frame or by
+    ``cycle_timeout_s`` without its CRC frame, is dropped and counted. Points past the
+    metadata's count (the last frame's empty places) are skipped. Detection time: the
+    metadata frame's receive time.
 
 Time limits compare a frame's time with the reference in both directions and never use a
 running maximum, so a clock step (NTP) costs at most the cycle open at that moment.
@@ -43,6 +55,7 @@ is an unknown id, not an Obj_0_Status); an extended DBC message matches only 29-
 
 from __future__ import annotations
 
+import binascii
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -54,11 +67,17 @@ from agent.radar.detections import DYNPROP_UNKNOWN, Detections
 from agent.radar.profile import (
     CONTI,
     CONTI_MESSAGES,
+    GENERIC,
+    KIND_CHECKSUM,
     KIND_EXTENDED,
     KIND_GENERAL,
     KIND_QUALITY,
     KIND_STATUS,
+    POINT_SIGNALS,
+    POINTS,
+    POINTS_PER_FRAME,
     RadarProfile,
+    RadarSetup,
     prob_exist_from_class,
 )
 
@@ -75,6 +94,18 @@ R_UNMATCHED = {
     KIND_QUALITY: "Obj_2_Quality frame without its Obj_1_General in the cycle",
     KIND_EXTENDED: "Obj_3_Extended frame without its Obj_1_General in the cycle",
 }
+R_CRC = "point cycle whose CRC-16 failed (dropped)"
+R_NO_CRC = "point cycle without its CRC frame (dropped)"
+R_POINTS_NO_CYCLE = "point or CRC frame without its metadata frame"
+R_AFTER_CRC = "point frame after its cycle's CRC frame"
+R_CHANNEL = "frame on a CAN channel that no [[radar.sensors]] names"
+R_MERGED = (
+    "frame of another CAN channel read as the same bus (sensors of different buses merge: "
+    "name each [[radar.sensors]] channel)"
+)
+# The CRC-16/CCITT of the Mando point cycles starts from this (binascii.crc_hqx's
+# polynomial is CCITT's 0x1021, unreflected, no final xor).
+CRC16_INIT = 0xFFFF
 
 
 @dataclass
@@ -85,19 +116,19 @@ class _Rows:
     t: np.ndarray  # float64
     kind: np.ndarray  # int8 KIND_* (generic: always KIND_GENERAL)
     sensor: np.ndarray  # int16
-    slot: np.ndarray  # int32, generic: index into profile.objects; conti: unused (0)
-    data: np.ndarray  # uint8 [n, 8]
+    slot: np.ndarray  # int32, generic: index into profile.objects; points: into .points
+    data: np.ndarray  # uint8 [n, 8] (CAN FD profiles: [n, 64])
     key: np.ndarray  # int64, the cycle: position of its first frame (conti: its status)
 
     @staticmethod
-    def empty() -> _Rows:
+    def empty(width: int = 8) -> _Rows:
         return _Rows(
             np.empty(0, np.int64),
             np.empty(0),
             np.empty(0, np.int8),
             np.empty(0, np.int16),
             np.empty(0, np.int32),
-            np.empty((0, 8), np.uint8),
+            np.empty((0, width), np.uint8),
             np.empty(0, np.int64),
         )
 
@@ -129,6 +160,7 @@ class _Cycle:
     t_ref: float  # a frame with |t - t_ref| > limit ends the cycle (conti: t; generic: last)
     limit: float
     close_pos: int = _NONE
+    crc_closed: bool = False  # points: closed by its CRC frame (else dropped)
 
 
 def _where(t: float, can_id: int) -> str:
@@ -138,6 +170,36 @@ def _where(t: float, can_id: int) -> str:
 
 def _where_s(t: float, sensor: int) -> str:
     return f"t={t:.6f} sensor {sensor}"
+
+
+def _layout_groups(layouts: list) -> tuple[np.ndarray, list[MessageLayout]]:
+    """(group of each layout, one layout per group): layouts with the same signals at the
+    same bits (TRACK_A_0 .. TRACK_A_15: only the id differs) are decoded together. None
+    (no such message) is group 0 of nothing."""
+    group = np.zeros(len(layouts), np.int32)
+    uniq: list[MessageLayout] = []
+    for i, lay in enumerate(layouts):
+        if lay is None:
+            continue
+        for gi, u in enumerate(uniq):
+            if u.fields == lay.fields:
+                group[i] = gi
+                break
+        else:
+            group[i] = len(uniq)
+            uniq.append(lay)
+    return group, uniq
+
+
+def _fit(data: np.ndarray, width: int) -> np.ndarray:
+    """Payload rows cut or zero-padded to ``width`` bytes."""
+    if data.shape[1] == width:
+        return data
+    if data.shape[1] > width:
+        return data[:, :width]
+    out = np.zeros((data.shape[0], width), np.uint8)
+    out[:, : data.shape[1]] = data
+    return out
 
 
 class RadarDecoder:
@@ -152,9 +214,11 @@ class RadarDecoder:
         self.record_cycles = record_cycles
         self.cycle_records: list[np.ndarray] = []
         self._conti = profile.kind == CONTI
+        self._points = profile.kind == POINTS
+        self._width = profile.width
         self._nframes = 0
         self._open: dict[int, _Cycle] = {}
-        self._carry = _Rows.empty()
+        self._carry = _Rows.empty(self._width)
         # Conti object frames that cannot close anything yet: assigned to their cycles later,
         # which gives the same result and keeps 1-frame pushes cheap.
         self._pending: list[_Rows] = []
@@ -177,9 +241,17 @@ class RadarDecoder:
                     cid = base + 0x10 * s
                     if cid not in configured:
                         rows.append((cid, KIND_STATUS, s, 0, 0, 0))
+        elif self._points:
+            for i, g in enumerate(p.points):
+                rows.append((g.meta_id, KIND_STATUS, g.sensor, i, g.meta_layout.min_dlc, 1))
+                rows.append((g.points_id, KIND_GENERAL, g.sensor, i, g.points_layout.min_dlc, 1))
+                rows.append((g.crc_id, KIND_CHECKSUM, g.sensor, i, g.crc_layout.min_dlc, 1))
         else:
             for i, m in enumerate(p.objects):
                 rows.append((m.can_id, KIND_GENERAL, m.sensor, i, m.layout.min_dlc, 1))
+                if m.quality_id is not None:
+                    lay = m.quality_layout
+                    rows.append((m.quality_id, KIND_QUALITY, m.sensor, i, lay.min_dlc, 1))
         rows.sort()
         a = np.array(rows, np.int64).reshape(-1, 6)
         self._ids = a[:, 0].astype(np.uint32)
@@ -189,6 +261,14 @@ class RadarDecoder:
         self._min_dlc = a[:, 4].astype(np.uint8)
         self._configured = a[:, 5].astype(bool)
         self._known = np.array(sorted(p.known_ids()), np.uint32)
+        self._generic_valid = p.generic.valid if p.kind == GENERIC else None
+        if p.kind == GENERIC:
+            # Object slots whose messages have the same signals at the same bits (TRACK_A_0
+            # .. TRACK_A_15: only the id differs) are decoded together, one pass a group.
+            self._slot_group, self._group_layouts = _layout_groups([m.layout for m in p.objects])
+            self._quality_group, self._quality_layouts = _layout_groups(
+                [m.quality_layout for m in p.objects]
+            )
         if self._conti:
             self._layouts = {
                 s: {k: lay for k, (_, lay) in per.items()} for s, per in p.conti.items()
@@ -273,7 +353,16 @@ class RadarDecoder:
             )
         else:
             expiring = False
-        if acc.size == 0 and not expiring:
+        timing = None
+        if self._generic_valid is not None and acc.size:
+            # Frames of empty slots: only their times matter (they shape the cycles).
+            ok = self._valid_frames(np.asarray(batch.data)[acc], self._slot[li[acc]],
+                                    self._kind[li[acc]])  # fmt: skip
+            if not ok.all():
+                empty = acc[~ok]
+                timing = (empty, self._sensor[li[empty]])
+                acc = acc[ok]
+        if acc.size == 0 and not expiring and timing is None:
             return Detections.empty()
         rows = _Rows(
             pos=pos[acc],
@@ -281,7 +370,7 @@ class RadarDecoder:
             kind=self._kind[li[acc]],
             sensor=self._sensor[li[acc]],
             slot=self._slot[li[acc]],
-            data=np.asarray(batch.data)[acc],
+            data=_fit(np.asarray(batch.data)[acc], self._width),
             key=np.zeros(acc.size, np.int64),
         )
         if self._conti:
@@ -297,8 +386,10 @@ class RadarDecoder:
             rows = _Rows.concat([*self._pending, rows])
             self._pending = []
             closed, rows = self._assign_conti(rows, pos, t)
+        elif self._points:
+            closed, rows = self._assign_points(rows, pos, t)
         else:
-            closed, rows = self._assign_generic(rows, pos, t)
+            closed, rows = self._assign_generic(rows, pos, t, timing)
         return self._emit(closed, _Rows.concat([self._carry, rows]))
 
     def flush(self) -> Detections:
@@ -411,15 +502,27 @@ class RadarDecoder:
         self.skips.skip(R_NO_CYCLE, _where_s(rows.t[i0], s), int(orphan.sum()))
         return np.zeros_like(orphan)
 
-    def _assign_generic(self, rows: _Rows, pos, t) -> tuple[list[_Cycle], _Rows]:
+    def _assign_generic(
+        self, rows: _Rows, pos, t, timing: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[list[_Cycle], _Rows]:
+        """Cycles of the batch's object frames (``rows``) and of ``timing``: (batch index,
+        sensor) of the frames of empty slots, which shape the cycles and are otherwise
+        dropped."""
         gap = self.profile.cycle_gap_s
         closed: list[_Cycle] = []
-        for s in sorted(set(np.unique(rows.sensor).tolist()) | set(self._open)):
+        row_idx = rows.pos - pos[0] if len(pos) else np.empty(0, np.int64)  # batch indices
+        t_idx, t_sensor = timing if timing is not None else (np.empty(0, np.int64), None)
+        sensors = set(np.unique(rows.sensor).tolist()) | set(self._open)
+        if t_idx.size:
+            sensors |= set(np.unique(t_sensor).tolist())
+        for s in sorted(sensors):
             sel = np.flatnonzero(rows.sensor == s)
             op = self._open.pop(s, None)
             # Time of the sensor's latest object frame before each frame of the batch.
             mine = np.zeros(len(pos), bool)
-            mine[np.searchsorted(pos, rows.pos[sel])] = True
+            mine[row_idx[sel]] = True
+            if t_idx.size:
+                mine[t_idx[t_sensor == s]] = True
             idx = np.where(mine, np.arange(len(pos)), -1)
             prev_idx = np.concatenate([[-1], np.maximum.accumulate(idx)[:-1]])
             has_prev = (prev_idx >= 0) | (op is not None)
@@ -431,25 +534,23 @@ class RadarDecoder:
             prev_n = np.concatenate([[0], nviol])[np.maximum(prev_idx, -1) + 1]
             prev_n = np.where(prev_idx >= 0, prev_n, 0)
             new_all = mine & ((~has_prev) | (nviol > prev_n))
-            new = new_all[mine]
-            k = np.cumsum(new)
             cycles = [op] if op else []
-            for i in sel[new]:
-                ti = float(rows.t[i])
-                cycles.append(_Cycle(int(rows.pos[i]), int(s), ti, -1, -1, ti, gap))
-            ci = k - 1 + (1 if op else 0)
+            for i in np.flatnonzero(new_all).tolist():
+                ti = float(t[i])
+                cycles.append(_Cycle(int(pos[i]), int(s), ti, -1, -1, ti, gap))
+            # The cycle of each of the sensor's frames of the batch.
+            cyc = np.cumsum(new_all) - 1 + (1 if op else 0)
             keys = np.array([c.key for c in cycles], np.int64)
-            rows.key[sel] = keys[ci]
+            rows.key[sel] = keys[cyc[row_idx[sel]]]
             # Each cycle's last frame; it closes at the first gap-breaking frame after it.
-            last_pos = np.full(len(cycles), -1, np.int64)
-            if op:
-                last_pos[0] = -1  # before this batch
-            np.maximum.at(last_pos, ci, rows.pos[sel])
+            last_pos = np.full(len(cycles), -1, np.int64)  # -1: before this batch
+            m_idx = np.flatnonzero(mine)
+            np.maximum.at(last_pos, cyc[m_idx], pos[m_idx])
             last_t = np.full(len(cycles), np.nan)
             if op:
                 last_t[0] = op.t_ref
             has = last_pos >= 0
-            last_t[has] = t[np.searchsorted(pos, last_pos[has])]
+            last_t[has] = t[last_pos[has] - pos[0]]
             vpos = pos[viol]
             j = np.searchsorted(vpos, np.maximum(last_pos, pos[0] - 1), side="right")
             close = np.full(len(cycles), _NONE, np.int64)
@@ -483,6 +584,8 @@ class RadarDecoder:
         self.cycles += len(closed)
         if self._conti:
             det = self._detections_conti(closed, rows, row_cycle)
+        elif self._points:
+            det = self._detections_points(closed, rows, row_cycle)
         else:
             det = self._detections_generic(closed, rows, row_cycle)
         return det
@@ -572,60 +675,335 @@ class RadarDecoder:
                 self.skips.skip(R_UNMATCHED[kind], None, n_unmatched)
         return Detections(**out)
 
+    # --- generic ---------------------------------------------------------------------------
+
+    def _valid_frames(self, data: np.ndarray, slot: np.ndarray, kind: np.ndarray) -> np.ndarray:
+        """Which frames are worth decoding: all but the object frames of empty slots."""
+        g = self.profile.generic
+        keep = np.ones(len(slot), bool)
+        obj = kind == KIND_GENERAL
+        grp = self._slot_group[slot]
+        for gi, lay in enumerate(self._group_layouts):
+            sel = np.flatnonzero(obj & (grp == gi))
+            if sel.size:
+                keep[sel] = g.is_valid(lay[g.valid].raw(data[sel]))
+        return keep
+
     def _detections_generic(self, closed: list[_Cycle], rows: _Rows, row_cycle) -> Detections:
         p = self.profile
         g = p.generic
         order = np.lexsort((rows.pos, row_cycle))
         rows = rows.take(order)
         rc = row_cycle[order]
+        is_q = rows.kind == KIND_QUALITY
+        qrows, qrc = rows.take(is_q), rc[is_q]
+        rows, rc = rows.take(~is_q), rc[~is_q]
         m = len(rows)
         t_c = np.array([c.t for c in closed], np.float64)
-        x = np.full(m, np.nan)
-        y = np.full(m, np.nan)
-        vx = np.full(m, np.nan)
-        vy = np.full(m, np.nan)
-        rcs = np.full(m, np.nan)
+        cols = {k: np.full(m, np.nan) for k in ("x", "y", "vx", "vy", "rr", "tg", "rcs")}
         oid = rows.slot.astype(np.int64)
-        valid = np.ones(m, bool)
-        for slot in np.unique(rows.slot).tolist():
-            sm = rows.slot == slot
-            lay = p.objects[slot].layout
+        grp = self._slot_group[rows.slot]
+        for gi in np.unique(grp).tolist():
+            sm = np.flatnonzero(grp == gi)
+            lay = self._group_layouts[gi]
             d = rows.data[sm]
             if g.x is not None:
                 xv, yv = lay[g.x].decode(d), lay[g.y].decode(d) * g.y_sign
             else:
                 r_m = lay[g.range].decode(d)
-                az = np.radians(lay[g.azimuth].decode(d)) * g.y_sign
+                az = lay[g.azimuth].decode(d)
+                az = (az if g.azimuth_rad else np.radians(az)) * g.y_sign
                 xv, yv = r_m * np.cos(az), r_m * np.sin(az)
-            x[sm], y[sm] = xv, yv
-            if g.vx is not None:
-                vx[sm], vy[sm] = lay[g.vx].decode(d), lay[g.vy].decode(d) * g.y_sign
-            elif g.range_rate is not None:
-                rr = lay[g.range_rate].decode(d)
-                rn = np.hypot(xv, yv)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    vx[sm] = np.where(rn > 0, rr * xv / rn, rr)
-                    vy[sm] = np.where(rn > 0, rr * yv / rn, 0.0)
-            if g.rcs is not None:
-                rcs[sm] = lay[g.rcs].decode(d)
+            cols["x"][sm], cols["y"][sm] = xv, yv
+            for key, sig, sign in (
+                ("vx", g.vx, 1.0),
+                ("vy", g.vy, g.y_sign),
+                ("rr", g.range_rate, 1.0),
+                ("tg", g.lat_rate, g.y_sign),
+                ("rcs", g.rcs, 1.0),
+            ):
+                if sig is not None:
+                    cols[key][sm] = lay[sig].decode(d) * sign
             if g.id is not None:
                 oid[sm] = lay[g.id].raw(d)
-            if g.valid is not None:
-                v = lay[g.valid].raw(d)
-                if g.valid_values is not None:
-                    valid[sm] = np.isin(v, g.valid_values)
-                else:
-                    valid[sm] = ~np.isin(v, g.invalid_values)
-        det = Detections(
+        prob = np.full(m, np.nan)
+        if len(qrows):
+            prob = self._join_quality(rows, rc, qrows, qrc)
+        if self.record_cycles:
+            n_obj = np.bincount(rc, minlength=len(closed))
+            self.cycle_records.append(
+                np.array(
+                    [(c.t, c.sensor, -1, -1, n) for c, n in zip(closed, n_obj, strict=True)],
+                    np.float64,
+                ).reshape(-1, 5)
+            )
+        return Detections(
             t=t_c[rc],
             sensor=rows.sensor.astype(np.int16),
             obj_id=oid.astype(np.int16),
+            dist_long_m=cols["x"],
+            dist_lat_m=cols["y"],
+            vrel_long_mps=cols["vx"],
+            vrel_lat_mps=cols["vy"],
+            dyn_prop=np.full(m, DYNPROP_UNKNOWN, np.int8),
+            rcs_dbsm=cols["rcs"],
+            prob_exist=prob,
+            range_rate_mps=cols["rr"],
+            tangential_mps=cols["tg"],
+        )
+
+    def _join_quality(self, rows: _Rows, rc, qrows: _Rows, qrc) -> np.ndarray:
+        """prob_exist of each object row from the quality frame of its slot and cycle (the
+        first one); those of empty slots join nothing and are not decoded."""
+        p = self.profile
+        g = p.generic
+        qkey = qrc.astype(np.int64) * 65536 + qrows.slot
+        okey = rc.astype(np.int64) * 65536 + rows.slot
+        ukey, first = np.unique(qkey, return_index=True)
+        j = np.minimum(np.searchsorted(ukey, okey), max(len(ukey) - 1, 0))
+        hit = ukey[j] == okey
+        out = np.full(len(rows), np.nan)
+        if not hit.any():
+            return out
+        q = first[j[hit]]  # the quality row of each object row that has one
+        val = np.full(q.size, np.nan)
+        qgrp = self._quality_group[qrows.slot[q]]
+        for gi in np.unique(qgrp).tolist():
+            sm = np.flatnonzero(qgrp == gi)
+            lay = self._quality_layouts[gi]
+            val[sm] = lay[g.prob_exist].decode(qrows.data[q[sm]]) / g.prob_exist_max
+        out[hit] = np.clip(val, 0.0, 1.0)
+        return out
+
+    # --- points ----------------------------------------------------------------------------
+
+    def _assign_points(self, rows: _Rows, pos, t) -> tuple[list[_Cycle], _Rows]:
+        timeout = self.profile.cycle_timeout_s
+        closed: list[_Cycle] = []
+        keep = np.ones(len(rows), bool)
+        meta_rows = np.flatnonzero(rows.kind == KIND_STATUS)
+        count = np.zeros(len(rows), np.int64)
+        for gi, grp in enumerate(self.profile.points):
+            sel = meta_rows[rows.slot[meta_rows] == gi]
+            if sel.size:
+                count[sel] = grp.meta_layout["RADAR_POINT_COUNT"].raw(rows.data[sel])
+        for s in sorted(set(np.unique(rows.sensor).tolist()) | set(self._open)):
+            sel = np.flatnonzero(rows.sensor == s)
+            is_meta = rows.kind[sel] == KIND_STATUS
+            st = sel[is_meta]
+            cycles = [self._open.pop(s)] if s in self._open else []
+            carried = len(cycles)
+            for p0, ts, n in zip(
+                rows.pos[st].tolist(), rows.t[st].tolist(), count[st].tolist(), strict=True
+            ):
+                cycles.append(_Cycle(p0, int(s), ts, n, -1, ts, timeout))
+            if not cycles:
+                if sel.size:
+                    self.skips.skip(R_POINTS_NO_CYCLE, _where_s(rows.t[sel[0]], s), sel.size)
+                keep[sel] = False
+                continue
+            keys = np.array([c.key for c in cycles], np.int64)
+            new_pos = keys[carried:]
+            ci = np.searchsorted(new_pos, rows.pos[sel], side="right") - 1 + carried
+            seg = np.searchsorted(new_pos, pos, side="right") - 1 + carried
+            t_c = np.array([c.t for c in cycles])
+            expiry = self._first_expiry(seg, t_c, timeout, pos, t, seg >= 0)
+            orphan = ci < 0
+            ci_ok = np.maximum(ci, 0)
+            late = ~orphan & ~is_meta & (expiry[ci_ok] <= rows.pos[sel])
+            # The first CRC frame of a cycle closes it; what of the cycle comes after is
+            # out of place.
+            is_crc = (rows.kind[sel] == KIND_CHECKSUM) & ~orphan & ~late
+            crc_pos = np.full(len(cycles), _NONE, np.int64)
+            np.minimum.at(crc_pos, ci_ok[is_crc], rows.pos[sel][is_crc])
+            after = ~orphan & ~late & ~is_meta & (rows.pos[sel] > crc_pos[ci_ok])
+            for mask, reason in ((orphan, R_POINTS_NO_CYCLE), (late, R_LATE), (after, R_AFTER_CRC)):
+                if mask.any():
+                    self.skips.skip(reason, _where_s(rows.t[sel[mask][0]], s), int(mask.sum()))
+            keep[sel[orphan | late | after]] = False
+            rows.key[sel] = keys[ci_ok]
+            nxt = np.full(len(cycles), _NONE, np.int64)
+            nxt[:-1] = keys[1:]
+            close = np.minimum(np.minimum(nxt, expiry), crc_pos)
+            for c, cp, crc in zip(cycles, close.tolist(), crc_pos.tolist(), strict=True):
+                if cp != _NONE:
+                    c.close_pos = cp
+                    c.crc_closed = cp == crc
+                    closed.append(c)
+                else:
+                    self._open[s] = c
+        return closed, rows.take(keep)
+
+    def _detections_points(self, closed: list[_Cycle], rows: _Rows, row_cycle) -> Detections:
+        p = self.profile
+        order = np.lexsort((rows.pos, row_cycle))
+        rows = rows.take(order)
+        rc = row_cycle[order]
+        starts = np.searchsorted(rc, np.arange(len(closed) + 1))
+        good = np.zeros(len(closed), bool)
+        n_frames = np.bincount(rc[rows.kind == KIND_GENERAL], minlength=len(closed))
+        # Each cycle's rows: its metadata frame, its point frames, its CRC frame last.
+        crc_rows = np.flatnonzero(rows.kind == KIND_CHECKSUM)
+        want = np.full(len(closed), -1, np.int64)
+        crc_at = np.full(len(closed), -1, np.int64)
+        for gi, grp in enumerate(p.points):
+            sel = crc_rows[rows.slot[crc_rows] == gi]
+            if sel.size:
+                want[rc[sel]] = grp.crc_layout["CRC16"].raw(rows.data[sel])
+                crc_at[rc[sel]] = sel
+        full = all(
+            g.meta_layout.length == rows.data.shape[1] == g.points_layout.length for g in p.points
+        )
+        no_crc = bad_crc = 0
+        for i, c in enumerate(closed):
+            if not c.crc_closed:
+                no_crc += 1
+                continue
+            a, b = int(starts[i]), int(crc_at[i])
+            if full:  # whole rows, in order: the payloads as they came
+                payload = rows.data[a:b].tobytes()
+            else:
+                grp = p.points[int(rows.slot[a])]
+                payload = b"".join(
+                    rows.data[j, : (grp.meta_layout if rows.kind[j] == KIND_STATUS
+                                    else grp.points_layout).length].tobytes()
+                    for j in range(a, b)
+                )  # fmt: skip
+            if binascii.crc_hqx(payload, CRC16_INIT) == want[i]:
+                good[i] = True
+            else:
+                bad_crc += 1
+        if no_crc:
+            first = next(c for c in closed if not c.crc_closed)
+            self.skips.skip(R_NO_CRC, _where_s(first.t, first.sensor), no_crc)
+        if bad_crc:
+            first = next(c for c, ok in zip(closed, good, strict=True) if c.crc_closed and not ok)
+            self.skips.skip(R_CRC, _where_s(first.t, first.sensor), bad_crc)
+        if self.record_cycles:
+            self.cycle_records.append(
+                np.array(
+                    [(c.t, c.sensor, -1, c.nof, n) for c, n in zip(closed, n_frames, strict=True)],
+                    np.float64,
+                ).reshape(-1, 5)
+            )
+        # The point frames of the good cycles; each frame holds places 5 (MESSAGE_ID - 1) ..
+        # +4 of its cycle, of which those below the metadata's count are points.
+        pf = np.flatnonzero((rows.kind == KIND_GENERAL) & good[rc])
+        count = np.array([c.nof for c in closed], np.int64)
+        t_c = np.array([c.t for c in closed], np.float64)
+        parts = []
+        for gi in np.unique(rows.slot[pf]).tolist():
+            sel = pf[rows.slot[pf] == gi]
+            lay = p.points[gi].points_layout
+            d = rows.data[sel]
+            msg_id = lay["MESSAGE_ID"].raw(d)
+            place = 5 * (msg_id[:, None] - 1) + np.arange(POINTS_PER_FRAME)[None, :]
+            ok = (msg_id[:, None] >= 1) & (place < count[rc[sel]][:, None])
+            fr, k = np.nonzero(ok)  # the points worth decoding, frame by frame
+            if fr.size == 0:
+                continue
+            vals = {}
+            for name in POINT_SIGNALS:
+                per_k = np.stack(
+                    [lay[f"POINT_{j + 1}_{name}"].decode(d) for j in range(POINTS_PER_FRAME)], 1
+                )
+                vals[name] = per_k[fr, k]
+            az = vals["AZIMUTH"] * p.y_sign
+            rng = vals["DISTANCE"]
+            parts.append(
+                (sel[fr], place[fr, k], rng * np.cos(az), rng * np.sin(az), vals["REL_VELOCITY"])
+            )
+        if not parts:
+            return Detections.empty()
+        idx, place, x, y, rr = (np.concatenate(a) for a in zip(*parts, strict=True))
+        o = np.lexsort((place, idx))
+        idx, place, x, y, rr = idx[o], place[o], x[o], y[o], rr[o]
+        n = idx.size
+        nan = np.full(n, np.nan)
+        return Detections(
+            t=t_c[rc[idx]],
+            sensor=rows.sensor[idx].astype(np.int16),
+            obj_id=place.astype(np.int16),
             dist_long_m=x,
             dist_lat_m=y,
-            vrel_long_mps=vx,
-            vrel_lat_mps=vy,
-            dyn_prop=np.full(m, DYNPROP_UNKNOWN, np.int8),
-            rcs_dbsm=rcs,
-            prob_exist=np.full(m, np.nan),
+            vrel_long_mps=nan,
+            vrel_lat_mps=nan.copy(),
+            dyn_prop=np.full(n, DYNPROP_UNKNOWN, np.int8),
+            rcs_dbsm=nan.copy(),
+            prob_exist=nan.copy(),
+            range_rate_mps=rr,
+            tangential_mps=nan.copy(),
         )
-        return det.take(valid)
+
+
+class BusDecoders:
+    """The vehicle's radars on their buses: one RadarDecoder per channel that the sensors
+    name, each fed the frames of its channel (so the same ids on two buses are two sensors).
+    With one bus that names no channel it is the one decoder, whatever the frames' channels
+    (and frames of a second channel are counted: buses merging is a misconfiguration)."""
+
+    def __init__(self, setup: RadarSetup, record_cycles: bool = False):
+        self.setup = setup
+        self.decoders = [RadarDecoder(b, record_cycles) for b in setup.buses]
+        self._by_name = {b.channel: i for i, b in enumerate(setup.buses)}
+        self._any = len(setup.buses) == 1 and setup.buses[0].channel is None
+        self.own_skips = SkipCounter()
+        self._first_channel: str | None = None
+        self.frames_by_channel: dict[str, int] = {}
+
+    @property
+    def skips(self) -> SkipCounter:
+        out = SkipCounter()
+        out.merge(self.own_skips)
+        for d in self.decoders:
+            out.merge(d.skips)
+        return out
+
+    @property
+    def cycles(self) -> int:
+        return sum(d.cycles for d in self.decoders)
+
+    @property
+    def cycle_records(self) -> list[np.ndarray]:
+        return [r for d in self.decoders for r in d.cycle_records]
+
+    def push(self, batch: FrameBatch) -> Detections:
+        if not len(batch):
+            return Detections.empty()
+        counts = np.bincount(batch.channel, minlength=len(batch.channels))
+        for name, n in zip(batch.channels, counts.tolist(), strict=True):
+            if n:
+                self.frames_by_channel[name] = self.frames_by_channel.get(name, 0) + n
+        if self._any:
+            self._note_merged(batch, counts)
+            return self.decoders[0].push(batch)
+        out = []
+        # The frames of each channel, in their order: one stable sort, then slices.
+        single = int(np.count_nonzero(counts)) == 1
+        by_ch = batch if single else batch.take(np.argsort(batch.channel, kind="stable"))
+        ends = np.cumsum(counts)
+        for code, name in enumerate(batch.channels):
+            if not counts[code]:
+                continue
+            part = by_ch.take(slice(int(ends[code] - counts[code]), int(ends[code])))
+            i = self._by_name.get(name)
+            if i is None:
+                where = f"t={part.t[0]:.6f} channel '{name or '(unnamed)'}'"
+                self.own_skips.skip(R_CHANNEL, where, int(counts[code]))
+                continue
+            out.append(self.decoders[i].push(part))
+        return Detections.concat(out)
+
+    def _note_merged(self, batch: FrameBatch, counts: np.ndarray) -> None:
+        for code, name in enumerate(batch.channels):
+            if not counts[code] or not name:
+                continue
+            if self._first_channel is None:
+                self._first_channel = name
+            elif name != self._first_channel:
+                j = int(np.flatnonzero(batch.channel == code)[0])
+                where = f"t={batch.t[j]:.6f} channel '{name}' besides '{self._first_channel}'"
+                self.own_skips.skip(R_MERGED, where, int(counts[code]))
+
+    def flush(self) -> Detections:
+        return Detections.concat([d.flush() for d in self.decoders])

@@ -24,11 +24,20 @@ class Detections:
     obj_id: np.ndarray  # int16, the object's id in the list (-1 if the profile has none)
     dist_long_m: np.ndarray  # float64, along the sensor's boresight
     dist_lat_m: np.ndarray  # float64, to the left of the boresight (ISO 8855)
-    vrel_long_mps: np.ndarray  # float64, nan where the profile has no velocity
-    vrel_lat_mps: np.ndarray  # float64, nan where the profile has no velocity
+    # The velocity relative to the sensor, as far as the radar measures it (nan: a part it
+    # does not measure; agent.radar.motion turns what there is into a ground speed).
+    vrel_long_mps: np.ndarray  # float64, along the boresight
+    vrel_lat_mps: np.ndarray  # float64, to the left of the boresight
     dyn_prop: np.ndarray  # int8, DYNPROP_*; DYNPROP_UNKNOWN where the profile has none
     rcs_dbsm: np.ndarray  # float64, nan where unknown
     prob_exist: np.ndarray  # float64 in [0, 1], nan where no quality frame was seen
+    range_rate_mps: np.ndarray | None = None  # float64, along the line of sight (+: receding)
+    tangential_mps: np.ndarray | None = None  # float64, across it (+: counter-clockwise)
+
+    def __post_init__(self) -> None:
+        for name in ("range_rate_mps", "tangential_mps"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(self.t.shape[0], np.nan))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])

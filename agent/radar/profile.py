@@ -1,7 +1,15 @@
 """Radar profiles: which CAN messages carry the object list, and how to read (and write) them.
 
 A profile is chosen by the vehicle file's ``[radar]`` table (interfaces.md section 4). Every key
-of that table other than ``profile``, ``dbc`` and ``sensors`` is a profile option.
+of that table other than ``profile``, ``dbc`` and ``sensors`` is a profile option. A mistake
+in them is refused at start with a message that names the vehicle file and says what to change.
+
+Sensors and buses
+    Each ``[[radar.sensors]]`` may name its CAN ``channel`` (the interface name candump -L
+    writes in a log, the python-can channel live): then each bus is read on its own, and
+    several radars sending the same ids on several buses (how Toyota and Hyundai cars wire
+    theirs) are several sensors. Either every sensor names its channel or none does. On one
+    bus, the rules below say which sensor sends which message.
 
 Profile ``conti-ars-srr`` (the default)
     The Continental ARS408-21 / ARS404 / SRR308-21 object list of interfaces.md section 1,
@@ -19,41 +27,65 @@ Profile ``conti-ars-srr`` (the default)
       about 14 Hz.
 
 Profile ``generic``: any radar that sends one object (track) per CAN frame
-    For other vendors' object or track messages (Toyota ``TRACK_A_*``, Delphi ESR
-    ``CAN_TX_TRACK_*``...). ``dbc`` is required. Options:
+    For other vendors' object or track messages: Toyota's ``TRACK_A_0..15`` (opendbc's
+    ``toyota_adas.dbc``), the Delphi ESR's ``Target1..Target64`` with their
+    ``CAN_TX_TRACK_*`` signals (``ESR.dbc``)... ``dbc`` is required. Options:
 
     - ``object_messages``: a list of message names (``["TRACK_A_0", "TRACK_A_1"]``), or one
       string, a regular expression that message names must match in full
       (``"TRACK_A_\\d+"``). Required. The object id of a frame is ``id_signal`` when given,
       else the message's position in this list (its track slot), sorted by CAN id for a regex.
     - position, either ``x_signal`` + ``y_signal`` (m; x forward along the boresight, y
-      lateral) or ``range_signal`` (m) + ``azimuth_signal`` (deg, from the boresight).
+      lateral) or ``range_signal`` (m) + ``azimuth_signal`` (deg, from the boresight; or
+      ``azimuth_unit = "rad"``).
     - ``y_positive = "left"`` (default) or ``"right"``: the side where the DBC's lateral
       position (or azimuth) is positive; the agent's own frame is left-positive (ISO 8855).
-    - optional: ``vx_signal`` + ``vy_signal`` (m/s, same axes), or ``range_rate_signal``
-      (m/s, split along the azimuth); ``rcs_signal`` (dBm2); ``id_signal``.
+    - velocity, what the radar measures of the object's velocity relative to the sensor (at
+      most two; agent.radar.motion turns them into a speed over the ground): ``vx_signal``
+      (m/s along the boresight; alone, a longitudinal-only relative speed such as Toyota's
+      REL_SPEED), ``vy_signal`` (across it), ``range_rate_signal`` (m/s along the line of
+      sight, positive when the range grows: the radial speed most radars give) and
+      ``lat_rate_signal`` (m/s across the line of sight, positive towards growing azimuth:
+      the ESR's CAN_TX_TRACK_LAT_RATE). Without any, moving objects are not recognised.
+    - optional: ``rcs_signal`` (dBm2); ``id_signal``.
     - optional: ``valid_signal`` with ``valid_values = [1]`` (default) or
-      ``invalid_values = [0]``: frames of empty track slots are dropped (not counted as
-      skipped: a radar sends them every cycle).
-    - which sensor sends a message: ``sensor_of_message = {TRACK_A_0 = 0, ...}``, or
-      ``sensor_id_shift = 16`` (the Continental scheme: the listed messages are sensor 0's,
-      sensor s sends them at id + shift * s), or nothing when the vehicle has one sensor.
+      ``invalid_values = [0]``: frames of empty track slots are dropped before any other
+      work (not counted as skipped: a radar sends them every cycle).
+    - optional: ``quality_messages`` (a list, or a regex as for ``object_messages``, of as
+      many messages), the message of each slot that carries its confidence (Toyota's
+      ``TRACK_B_n``), joined to the object of the same slot in the same cycle, and
+      ``prob_exist_signal`` in it, with ``prob_exist_max`` (default 100) the value that
+      means certain: prob_exist = value / max.
+    - which sensor sends a message (on one bus): ``sensor_of_message = {TRACK_A_0 = 0, ...}``
+      (a sensor id, or with channels a list of them: the sensor of each bus that sends it),
+      or ``sensor_id_shift = 16`` (the Continental scheme: the listed messages are sensor
+      0's, sensor s sends them at id + shift * s), or nothing when each bus has one sensor.
+      A shifted id that is another message of the DBC is refused.
     - ``cycle_gap_s`` (default 0.02): without a status frame a cycle is the burst of one
       sensor's object frames; it ends at the first frame (any id) whose time differs by more
       than this from the sensor's last object frame (radars send the whole list within a
       few ms, every 50 to 70 ms). The cycle's time is the receive time of its first frame.
 
-Example (Toyota radar, one sensor)::
+Profile ``mando-corner``: the Hyundai/Kia (Mando) corner radars' point lists, on CAN FD
+    opendbc's ``hyundai_kia_mando_corner_radar.dbc``: per sensor a group of messages
+    ``RADAR_POINTS_METADATA_0x<a>`` (announces a cycle and its RADAR_POINT_COUNT),
+    ``RADAR_POINTS_0x<a+1>`` (64-byte frames of five points each, POINT_k_DISTANCE (m),
+    POINT_k_AZIMUTH (rad), POINT_k_REL_VELOCITY (radial, m/s), MESSAGE_ID the frame's place
+    1..13 in the cycle) and ``RADAR_POINTS_CHECKSUM_0x<a+4>`` (CRC16, closes the cycle).
+    The CRC-16/CCITT (polynomial 0x1021, initial value 0xFFFF, as opendbc's generator
+    records it) covers the payloads of the metadata frame and the point frames, in the order
+    they came; a cycle whose CRC fails, or that ends without its CRC frame, is dropped and
+    counted. Points past RADAR_POINT_COUNT (the last frame's empty places) are skipped.
+    ``dbc`` is required. Options:
 
-    [radar]
-    profile = "generic"
-    dbc = "toyota_radar.dbc"
-    object_messages = "TRACK_A_\\d+"
-    x_signal = "LONG_DIST"
-    y_signal = "LAT_DIST"
-    y_positive = "right"
-    vx_signal = "REL_SPEED"
-    valid_signal = "VALID"
+    - ``sensor_of_message = {RADAR_POINTS_0x101 = 0, RADAR_POINTS_0x201 = 1}``: the sensor of
+      each points message (with channels a list per message, one sensor per bus); without
+      it, the groups are given to the sensors of each bus in the order of their ids.
+    - ``y_positive`` (default ``"left"``): the side where the azimuth is positive.
+    - ``cycle_timeout_s`` (default 0.2): a cycle whose CRC frame has not come this long
+      after its metadata frame is dropped (the sensors cycle at 20 Hz).
+
+Examples: the vehicle files under ``docs/vehicles/`` (tested by tests/test_vendor_radars.py).
 """
 
 from __future__ import annotations
@@ -61,28 +93,30 @@ from __future__ import annotations
 import math
 import re
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cantools
 import numpy as np
 
-from agent.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_SFF_MASK, frame_key
+from agent.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_SFF_MASK, format_key, frame_key
 from agent.errors import InputError
 from agent.radar.bitfields import MessageLayout
-from agent.vehicle import DEFAULT_PROFILE, RadarProfileConfig
+from agent.vehicle import DEFAULT_PROFILE, RadarProfileConfig, SensorMount
 
 CONTI = DEFAULT_PROFILE  # "conti-ars-srr"
 GENERIC = "generic"
+POINTS = "mando-corner"
+PROFILES = (CONTI, GENERIC, POINTS)
 DBC_NAME = "conti_ars_srr.dbc"
 
 # Kinds of frame a profile's decoder wants (the values are used as array codes).
-KIND_STATUS = 0
-KIND_GENERAL = 1
-KIND_QUALITY = 2
+KIND_STATUS = 0  # conti: Obj_0_Status; points: the metadata frame
+KIND_GENERAL = 1  # conti: Obj_1_General; generic: an object frame; points: a points frame
+KIND_QUALITY = 2  # conti: Obj_2_Quality; generic: a slot's quality frame
 KIND_EXTENDED = 3
-
+KIND_CHECKSUM = 4  # points: the CRC frame that closes a cycle
 CONTI_MESSAGES = {
     KIND_STATUS: ("Obj_0_Status", 0x60A, ("NofObjects", "MeasCounter", "InterfaceVersion")),
     KIND_GENERAL: (
@@ -195,34 +229,57 @@ def load_dbc(path: str | Path) -> cantools.database.can.Database:
 
 @dataclass
 class RadarProfile:
-    """What the decoder needs to know about a radar's CAN protocol. Build with load_profile."""
+    """What the decoder needs to know about the radars of one CAN bus. Build with
+    load_profile (one bus) or load_radars (the vehicle's buses)."""
 
     name: str
-    kind: str  # CONTI or GENERIC
+    kind: str  # CONTI, GENERIC or POINTS
     sensor_ids: tuple[int, ...]
     db: cantools.database.can.Database
     dbc_path: Path
     cycle_timeout_s: float = 0.5
+    channel: str | None = None  # the bus it reads (None: every frame, whatever its channel)
     # --- conti: per sensor, per KIND_*: (can_id, layout with canonical signal names) ---
     conti: dict[int, dict[int, tuple[int, MessageLayout]]] = field(default_factory=dict)
-    # --- generic ---
+    # --- generic: object messages (and their quality messages) ---
     objects: tuple[GenericMessage, ...] = ()
     generic: GenericSignals | None = None
     cycle_gap_s: float = 0.02
+    # --- points ---
+    points: tuple[PointGroup, ...] = ()
+    y_sign: float = 1.0
 
     def can_ids(self) -> list[int]:
         """Every CAN id the decoder uses (for kernel can_filters), sorted; FrameBatch ids:
         those of extended (29-bit) DBC messages carry CAN_EFF_FLAG."""
         if self.kind == CONTI:
             ids = {cid for per in self.conti.values() for cid, _ in per.values()}
+        elif self.kind == GENERIC:
+            ids = {m.can_id for m in self.objects} | {
+                m.quality_id for m in self.objects if m.quality_id is not None
+            }
         else:
-            ids = {m.can_id for m in self.objects}
+            ids = {i for g in self.points for i in (g.meta_id, g.points_id, g.crc_id)}
         return sorted(ids)
 
     def known_ids(self) -> set[int]:
         """Ids the DBC knows (the decoder ignores these quietly when it does not use them)."""
         ids = {message_key(m) for m in self.db.messages}
         return ids | set(self.can_ids())
+
+    @property
+    def needs_fd(self) -> bool:
+        """Whether its messages are CAN FD frames (longer than 8 bytes)."""
+        if self.kind == POINTS:
+            return any(g.points_layout.length > 8 for g in self.points)
+        if self.kind == GENERIC:
+            return any(m.layout.length > 8 for m in self.objects)
+        return any(lay.length > 8 for per in self.conti.values() for _, lay in per.values())
+
+    @property
+    def width(self) -> int:
+        """Payload bytes a frame of this bus can carry: 8, or 64 with CAN FD."""
+        return 64 if self.needs_fd else 8
 
     # --- encoders for the simulator ---------------------------------------------------------
 
@@ -243,11 +300,15 @@ class RadarProfile:
 
         Generic: one frame per object, object i in sensor's i-th object message; ``x_m`` /
         ``y_m`` (left-positive; or the DBC signal names), optional ``vx_mps``, ``vy_mps``,
-        ``rcs_dbsm``, ``obj_id``. With a ``valid_signal``, unused slots are sent as invalid.
+        ``range_rate_mps``, ``tangential_mps``, ``rcs_dbsm``, ``obj_id``. With a
+        ``valid_signal``, unused slots are sent as invalid. (The points profile's cycles are
+        encoded by agent.sim.encoders.)
         """
         if self.kind == CONTI:
             return self._encode_conti(sensor_id, meas_counter, objects)
-        return self._encode_generic(sensor_id, objects)
+        if self.kind == GENERIC:
+            return self._encode_generic(sensor_id, objects)
+        raise ValueError(f"profile '{self.kind}': see agent.sim.encoders")
 
     def _encode_conti(self, sensor_id, meas_counter, objects) -> list[tuple[int, bytes]]:
         if sensor_id not in self.conti:
@@ -308,14 +369,19 @@ class RadarProfile:
         if g.x is not None:
             phys[g.x], phys[g.y] = x, y_dbc
         else:
-            phys[g.range], phys[g.azimuth] = np.hypot(x, y_dbc), np.degrees(np.arctan2(y_dbc, x))
-        for key, sig, sign in (("vx_mps", g.vx, 1.0), ("vy_mps", g.vy, g.y_sign)):
+            az = np.arctan2(y_dbc, x)
+            phys[g.range] = np.hypot(x, y_dbc)
+            phys[g.azimuth] = az if g.azimuth_rad else np.degrees(az)
+        for key, sig, sign in (
+            ("vx_mps", g.vx, 1.0),
+            ("vy_mps", g.vy, g.y_sign),
+            ("range_rate_mps", g.range_rate, 1.0),
+            ("tangential_mps", g.lat_rate, g.y_sign),
+            ("rcs_dbsm", g.rcs, 1.0),
+            ("obj_id", g.id, 1.0),
+        ):
             if sig is not None and key in objects:
                 phys[sig] = np.asarray(objects[key], np.float64) * sign
-        if g.rcs is not None and "rcs_dbsm" in objects:
-            phys[g.rcs] = np.asarray(objects["rcs_dbsm"], np.float64)
-        if g.id is not None and "obj_id" in objects:
-            phys[g.id] = np.asarray(objects["obj_id"], np.float64)
         frames: list[tuple[int, bytes]] = []
         for i, m in enumerate(slots):
             if i < n:
@@ -342,6 +408,8 @@ class GenericMessage:
     sensor: int
     slot: int  # position in object_messages: the object id when there is no id_signal
     layout: MessageLayout
+    quality_id: int | None = None  # the slot's quality message (quality_messages)
+    quality_layout: MessageLayout | None = None
 
 
 @dataclass(frozen=True)
@@ -354,11 +422,15 @@ class GenericSignals:
     vx: str | None = None
     vy: str | None = None
     range_rate: str | None = None
+    lat_rate: str | None = None  # across the line of sight
     rcs: str | None = None
     id: str | None = None
     valid: str | None = None
     valid_values: tuple[int, ...] | None = None
     invalid_values: tuple[int, ...] | None = None
+    azimuth_rad: bool = False
+    prob_exist: str | None = None  # in the quality message
+    prob_exist_max: float = 100.0
 
     def a_valid_value(self) -> int:
         if self.valid_values:
@@ -372,80 +444,198 @@ class GenericSignals:
         good = set(self.valid_values or ())
         return next(v for v in range(1 << 16) if v not in good)
 
+    def is_valid(self, raw: np.ndarray) -> np.ndarray:
+        if self.valid_values is not None:
+            return np.isin(raw, self.valid_values)
+        return ~np.isin(raw, self.invalid_values)
+
+
+# The Mando points message: five points a frame, these signals each.
+POINTS_PER_FRAME = 5
+POINT_SIGNALS = ("DISTANCE", "AZIMUTH", "REL_VELOCITY")
+
+
+@dataclass(frozen=True)
+class PointGroup:
+    """One point sensor's three messages on its bus."""
+
+    sensor: int
+    meta_id: int
+    points_id: int
+    crc_id: int
+    meta_layout: MessageLayout  # RADAR_POINT_COUNT
+    points_layout: MessageLayout  # MESSAGE_ID, POINT_k_DISTANCE / _AZIMUTH / _REL_VELOCITY
+    crc_layout: MessageLayout  # CRC16
+    name: str  # the points message's name, for reports
+
 
 # --- loading --------------------------------------------------------------------------------
 
-_CONTI_OPTIONS = {"cycle_timeout_s"}
-_GENERIC_OPTIONS = {
-    "object_messages",
-    "x_signal",
-    "y_signal",
-    "range_signal",
-    "azimuth_signal",
-    "y_positive",
-    "vx_signal",
-    "vy_signal",
-    "range_rate_signal",
-    "rcs_signal",
-    "id_signal",
-    "valid_signal",
-    "valid_values",
-    "invalid_values",
-    "sensor_of_message",
-    "sensor_id_shift",
-    "cycle_gap_s",
+# The options each profile accepts (besides profile, dbc and sensors).
+PROFILE_OPTIONS: dict[str, frozenset[str]] = {
+    CONTI: frozenset({"cycle_timeout_s"}),
+    GENERIC: frozenset(
+        {
+            "object_messages",
+            "x_signal",
+            "y_signal",
+            "range_signal",
+            "azimuth_signal",
+            "azimuth_unit",
+            "y_positive",
+            "vx_signal",
+            "vy_signal",
+            "range_rate_signal",
+            "lat_rate_signal",
+            "rcs_signal",
+            "id_signal",
+            "valid_signal",
+            "valid_values",
+            "invalid_values",
+            "quality_messages",
+            "prob_exist_signal",
+            "prob_exist_max",
+            "sensor_of_message",
+            "sensor_id_shift",
+            "cycle_gap_s",
+        }
+    ),
+    POINTS: frozenset({"sensor_of_message", "y_positive", "cycle_timeout_s"}),
 }
+POINTS_TIMEOUT_S = 0.2  # 4 cycles of a 20 Hz corner radar: its CRC frame comes within one
 
 
-def _bad(message: str) -> InputError:
-    return InputError(None, f"vehicle file [radar]: {message}")
+@dataclass(frozen=True)
+class _Ctx:
+    """Where the [radar] table came from, and which bus is being loaded (for messages)."""
+
+    source: str | None
+    channel: str | None = None
+    dbs: dict = field(default_factory=dict)  # DBCs loaded, by path
+
+    def load_dbc(self, path: Path) -> cantools.database.can.Database:
+        if path not in self.dbs:
+            self.dbs[path] = load_dbc(path)
+        return self.dbs[path]
+
+    def bad(self, message: str) -> InputError:
+        on = f" (channel {self.channel})" if self.channel else ""
+        if self.source is None:
+            return InputError(None, f"vehicle file [radar]{on}: {message}")
+        return InputError(self.source, f"[radar]{on}: {message}")
 
 
-def _positive(options: dict, key: str, default: float) -> float:
+def _positive(ctx: _Ctx, options: dict, key: str, default: float) -> float:
     v = options.get(key, default)
     if isinstance(v, bool) or not isinstance(v, int | float) or not (v > 0 and math.isfinite(v)):
-        raise _bad(f"'{key}' must be a positive number, not {v!r}")
+        raise ctx.bad(f"'{key}' must be a positive number, not {v!r}")
     return float(v)
 
 
-def load_profile(cfg: RadarProfileConfig, sensor_ids: Iterable[int]) -> RadarProfile:
-    """The profile the vehicle file's [radar] table describes, for these sensor ids."""
+@dataclass
+class RadarSetup:
+    """The vehicle's radars: one RadarProfile per CAN bus (one, channel None, when the
+    sensors name no channel)."""
+
+    buses: tuple[RadarProfile, ...]
+
+    @property
+    def name(self) -> str:
+        return self.buses[0].name
+
+    @property
+    def kind(self) -> str:
+        return self.buses[0].kind
+
+    def channels(self) -> list[str | None]:
+        return [b.channel for b in self.buses]
+
+    def can_ids(self, channel: str | None = None) -> list[int]:
+        """The ids read on ``channel`` (all buses' with None)."""
+        ids: set[int] = set()
+        for b in self.buses:
+            if channel is None or b.channel is None or b.channel == channel:
+                ids.update(b.can_ids())
+        return sorted(ids)
+
+    @property
+    def needs_fd(self) -> bool:
+        return any(b.needs_fd for b in self.buses)
+
+
+def load_radars(cfg: RadarProfileConfig, sensors: Sequence[SensorMount]) -> RadarSetup:
+    """The profiles the vehicle file's [radar] table describes: one per channel that its
+    sensors name, or one for all when they name none."""
+    ctx = _Ctx(cfg.source)
+    if not sensors:
+        raise ctx.bad("no sensors")
+    by_channel: dict[str | None, list[int]] = {}
+    for s in sensors:
+        by_channel.setdefault(s.channel, []).append(s.id)
+    if None in by_channel and len(by_channel) > 1:
+        raise ctx.bad("name the CAN channel of every sensor, or of none")
+    dbs: dict[Path, cantools.database.can.Database] = {}  # the buses share their DBC
+    buses = tuple(
+        load_profile(cfg, ids, channel=ch, _dbs=dbs)
+        for ch, ids in sorted(by_channel.items(), key=_ch_key)
+    )
+    return RadarSetup(buses)
+
+
+def _ch_key(item) -> str:
+    return item[0] or ""
+
+
+def load_profile(
+    cfg: RadarProfileConfig,
+    sensor_ids: Iterable[int],
+    channel: str | None = None,
+    _dbs: dict | None = None,
+) -> RadarProfile:
+    """The profile the vehicle file's [radar] table describes for the sensors of one bus."""
+    ctx = _Ctx(cfg.source, channel, {} if _dbs is None else _dbs)
     sensor_ids = tuple(sorted({int(s) for s in sensor_ids}))
     if not sensor_ids:
-        raise _bad("no sensors")
+        raise ctx.bad("no sensors")
     options = dict(cfg.options or {})
+    if cfg.name not in PROFILE_OPTIONS:
+        known = ", ".join(f"'{p}'" for p in PROFILES)
+        raise ctx.bad(f"unknown radar profile '{cfg.name}' (known: {known})")
+    unknown = set(options) - PROFILE_OPTIONS[cfg.name]
+    if unknown:
+        raise ctx.bad(
+            f"unknown option(s) for profile '{cfg.name}': {', '.join(sorted(unknown))} "
+            f"(its options: {', '.join(sorted(PROFILE_OPTIONS[cfg.name]))})"
+        )
     if cfg.name == CONTI:
-        unknown = set(options) - _CONTI_OPTIONS
-        if unknown:
-            raise _bad(f"unknown option(s) for profile '{CONTI}': {', '.join(sorted(unknown))}")
         dbc_path = Path(cfg.dbc) if cfg.dbc else default_dbc_path()
-        return _load_conti(dbc_path, sensor_ids, options)
-    if cfg.name == GENERIC:
-        unknown = set(options) - _GENERIC_OPTIONS
-        if unknown:
-            raise _bad(f"unknown option(s) for profile '{GENERIC}': {', '.join(sorted(unknown))}")
+        prof = _load_conti(ctx, dbc_path, sensor_ids, options)
+    else:
         if not cfg.dbc:
-            raise _bad(f"profile '{GENERIC}' needs a 'dbc' file")
-        return _load_generic(Path(cfg.dbc), sensor_ids, options)
-    raise _bad(f"unknown radar profile '{cfg.name}' (known: '{CONTI}', '{GENERIC}')")
+            raise ctx.bad(f"profile '{cfg.name}' needs a 'dbc' file")
+        loader = _load_generic if cfg.name == GENERIC else _load_points
+        prof = loader(ctx, Path(cfg.dbc), sensor_ids, options)
+    prof.channel = channel
+    return prof
 
 
 def _find_message(db, names: dict[str, int], name: str, sensor: int, base_id: int):
     """Message `<name>_S<s>`, else `<name>` (sensor 0's, shifted by 0x10 * s), else by id
-    (the 11-bit one: the protocol's ids are 11-bit). The id is a FrameBatch id."""
+    (the 11-bit one: the protocol's ids are 11-bit). The id is a FrameBatch id; the last
+    item says whether it was shifted."""
     per_sensor = f"{name}_S{sensor}"
     if per_sensor in names:
         m = db.get_message_by_name(per_sensor)
-        return message_key(m), m
+        return message_key(m), m, False
     if name in names:
         m = db.get_message_by_name(name)
         key = shifted_key(message_key(m), 0x10 * sensor)
-        return None if key is None else (key, m)
+        return None if key is None else (key, m, sensor != 0)
     try:
         m = db.get_message_by_frame_id(base_id + 0x10 * sensor)
     except KeyError:
         return None
-    return message_key(m), m
+    return message_key(m), m, False
 
 
 def _canonical_layout(msg, wanted: tuple[str, ...]) -> MessageLayout:
@@ -460,9 +650,27 @@ def _canonical_layout(msg, wanted: tuple[str, ...]) -> MessageLayout:
     return MessageLayout(full.name, full.frame_id, full.length, fields, full.extended)
 
 
-def _load_conti(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) -> RadarProfile:
-    db = load_dbc(dbc_path)
+def _db_keys(db) -> dict[int, str]:
+    return {message_key(m): m.name for m in db.messages}
+
+
+def _collision(ctx: _Ctx, what: str, key: int, dbc_keys: dict[int, str], dbc_path: Path, fix):
+    other = dbc_keys.get(key)
+    if other is not None:
+        ext = " (29-bit)" if key & CAN_EFF_FLAG else ""
+        raise ctx.bad(
+            f"{what} on id 0x{format_key(key)}{ext}, which is {other} in {dbc_path.name}: {fix}"
+        )
+
+
+def _load_conti(
+    ctx: _Ctx, dbc_path: Path, sensor_ids: tuple[int, ...], options: dict
+) -> RadarProfile:
+    db = ctx.load_dbc(dbc_path)
     names = {m.name: int(m.frame_id) for m in db.messages}
+    dbc_keys = _db_keys(db)
+    if any(s > 7 for s in sensor_ids):
+        raise ctx.bad(f"profile '{CONTI}' has sensor ids 0..7, not {max(sensor_ids)}")
     conti: dict[int, dict[int, tuple[int, MessageLayout]]] = {}
     for s in range(8):
         per: dict[int, tuple[int, MessageLayout]] = {}
@@ -470,7 +678,16 @@ def _load_conti(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) -> R
             found = _find_message(db, names, name, s, base_id)
             if found is None:
                 continue
-            cid, msg = found
+            cid, msg, shifted = found
+            if shifted and s in sensor_ids:
+                _collision(
+                    ctx,
+                    f"sensor {s}'s {msg.name} (id + 0x10 * {s}) is",
+                    cid,
+                    dbc_keys,
+                    dbc_path,
+                    f"the DBC needs the message {name}_S{s} of its own",
+                )
             lay = _canonical_layout(msg, wanted)
             missing = [x for x in _REQUIRED[kind] if x not in lay]
             if missing:
@@ -480,29 +697,27 @@ def _load_conti(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) -> R
             raise InputError(dbc_path, f"no Obj_0_Status / Obj_1_General for sensor {s}")
         if KIND_STATUS in per and KIND_GENERAL in per:
             conti[s] = per
-    if any(s > 7 for s in sensor_ids):
-        raise _bad(f"profile '{CONTI}' has sensor ids 0..7, not {max(sensor_ids)}")
     return RadarProfile(
         name=CONTI,
         kind=CONTI,
         sensor_ids=sensor_ids,
         db=db,
         dbc_path=dbc_path,
-        cycle_timeout_s=_positive(options, "cycle_timeout_s", 0.5),
+        cycle_timeout_s=_positive(ctx, options, "cycle_timeout_s", 0.5),
         conti={s: conti[s] for s in sensor_ids},
     )
 
 
-def _str_option(options: dict, key: str) -> str | None:
+def _str_option(ctx: _Ctx, options: dict, key: str) -> str | None:
     v = options.get(key)
     if v is None:
         return None
     if not isinstance(v, str) or not v:
-        raise _bad(f"'{key}' must be a signal name")
+        raise ctx.bad(f"'{key}' must be a signal name, not {v!r}")
     return v
 
 
-def _int_list(options: dict, key: str) -> tuple[int, ...] | None:
+def _int_list(ctx: _Ctx, options: dict, key: str) -> tuple[int, ...] | None:
     v = options.get(key)
     if v is None:
         return None
@@ -511,58 +726,119 @@ def _int_list(options: dict, key: str) -> tuple[int, ...] | None:
     if not isinstance(v, list) or not all(
         isinstance(x, int) and not isinstance(x, bool) for x in v
     ):
-        raise _bad(f"'{key}' must be a list of integers")
+        raise ctx.bad(f"'{key}' must be a list of integers, not {v!r}")
     return tuple(v)
 
 
-def _load_generic(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) -> RadarProfile:
-    db = load_dbc(dbc_path)
+def _messages(ctx: _Ctx, db, dbc_path: Path, options: dict, key: str, required: bool):
+    """The messages an option names: a list of names, or a regex (sorted by CAN id)."""
+    spec = options.get(key)
     by_name = {m.name: m for m in db.messages}
-    spec = options.get("object_messages")
+    if spec is None and not required:
+        return None
     if isinstance(spec, str):
         try:
             rx = re.compile(spec)
         except re.error as e:
-            raise _bad(f"object_messages is not a valid regular expression: {e}") from None
+            raise ctx.bad(f"{key} is not a valid regular expression: {e}") from None
         msgs = sorted((m for m in db.messages if rx.fullmatch(m.name)), key=lambda m: m.frame_id)
         if not msgs:
-            raise _bad(f"no message of {dbc_path.name} matches object_messages '{spec}'")
-    elif isinstance(spec, list) and spec and all(isinstance(x, str) for x in spec):
+            sample = ", ".join(sorted(by_name)[:6])
+            raise ctx.bad(
+                f"no message of {dbc_path.name} matches {key} '{spec}' (its messages: "
+                f"{sample}{', ...' if len(by_name) > 6 else ''})"
+            )
+        return msgs
+    if isinstance(spec, list) and spec and all(isinstance(x, str) for x in spec):
         missing = [x for x in spec if x not in by_name]
         if missing:
-            raise _bad(f"object_messages not in {dbc_path.name}: {', '.join(missing)}")
-        msgs = [by_name[x] for x in spec]
-    else:
-        raise _bad("'object_messages' (a list of message names or a regex) is required")
+            raise ctx.bad(f"{key} not in {dbc_path.name}: {', '.join(missing)}")
+        return [by_name[x] for x in spec]
+    raise ctx.bad(f"'{key}' (a list of message names or a regex) is required")
 
-    x, y = _str_option(options, "x_signal"), _str_option(options, "y_signal")
-    rng, az = _str_option(options, "range_signal"), _str_option(options, "azimuth_signal")
+
+def _sensor_map(ctx: _Ctx, options: dict, sensor_ids: tuple[int, ...]) -> dict[str, int] | None:
+    """sensor_of_message for this bus: message name -> the bus's sensor that sends it."""
+    of_msg = options.get("sensor_of_message")
+    if of_msg is None:
+        return None
+    if not isinstance(of_msg, dict):
+        raise ctx.bad("sensor_of_message must be a table {MESSAGE = sensor id (or [ids])}")
+    out: dict[str, int] = {}
+    for name, v in of_msg.items():
+        ids = v if isinstance(v, list) else [v]
+        if not ids or not all(isinstance(x, int) and not isinstance(x, bool) for x in ids):
+            raise ctx.bad(f"sensor_of_message: {name} = {v!r} is not a sensor id (or a list)")
+        mine = [x for x in ids if x in sensor_ids]
+        if len(mine) > 1:
+            raise ctx.bad(
+                f"sensor_of_message: sensors {mine[0]} and {mine[1]} on one bus both send "
+                f"{name}; give each its own [[radar.sensors]] channel"
+            )
+        if mine:
+            out[name] = mine[0]
+    return out
+
+
+def _load_generic(
+    ctx: _Ctx, dbc_path: Path, sensor_ids: tuple[int, ...], options: dict
+) -> RadarProfile:
+    db = ctx.load_dbc(dbc_path)
+    dbc_keys = _db_keys(db)
+    msgs = _messages(ctx, db, dbc_path, options, "object_messages", required=True)
+    qmsgs = _messages(ctx, db, dbc_path, options, "quality_messages", required=False)
+    if qmsgs is not None and len(qmsgs) != len(msgs):
+        raise ctx.bad(
+            f"quality_messages names {len(qmsgs)} messages but object_messages {len(msgs)}: "
+            "one quality message per object slot"
+        )
+
+    x, y = _str_option(ctx, options, "x_signal"), _str_option(ctx, options, "y_signal")
+    rng, az = _str_option(ctx, options, "range_signal"), _str_option(ctx, options, "azimuth_signal")
     if (x is None) != (y is None) or (rng is None) != (az is None) or (x is None) == (rng is None):
-        raise _bad("give x_signal and y_signal, or range_signal and azimuth_signal")
+        raise ctx.bad("give x_signal and y_signal, or range_signal and azimuth_signal")
     side = options.get("y_positive", "left")
     if side not in ("left", "right"):
-        raise _bad(f'y_positive must be "left" or "right", not {side!r}')
-    vx, vy = _str_option(options, "vx_signal"), _str_option(options, "vy_signal")
-    if (vx is None) != (vy is None):
-        raise _bad("give both vx_signal and vy_signal (or neither)")
+        raise ctx.bad(f'y_positive must be "left" or "right", not {side!r}')
+    unit = options.get("azimuth_unit", "deg")
+    if unit not in ("deg", "rad"):
+        raise ctx.bad(f'azimuth_unit must be "deg" or "rad", not {unit!r}')
+    velocity = {
+        k: _str_option(ctx, options, k)
+        for k in ("vx_signal", "vy_signal", "range_rate_signal", "lat_rate_signal")
+    }
+    if sum(v is not None for v in velocity.values()) > 2:
+        raise ctx.bad(
+            "give at most two of vx_signal, vy_signal, range_rate_signal, lat_rate_signal "
+            "(two components fix the velocity)"
+        )
+    prob = _str_option(ctx, options, "prob_exist_signal")
+    if (prob is None) != (qmsgs is None):
+        raise ctx.bad("quality_messages and prob_exist_signal go together")
     sig = GenericSignals(
         x=x,
         y=y,
         range=rng,
         azimuth=az,
         y_sign=1.0 if side == "left" else -1.0,
-        vx=vx,
-        vy=vy,
-        range_rate=_str_option(options, "range_rate_signal"),
-        rcs=_str_option(options, "rcs_signal"),
-        id=_str_option(options, "id_signal"),
-        valid=_str_option(options, "valid_signal"),
-        valid_values=_int_list(options, "valid_values"),
-        invalid_values=_int_list(options, "invalid_values"),
+        vx=velocity["vx_signal"],
+        vy=velocity["vy_signal"],
+        range_rate=velocity["range_rate_signal"],
+        lat_rate=velocity["lat_rate_signal"],
+        rcs=_str_option(ctx, options, "rcs_signal"),
+        id=_str_option(ctx, options, "id_signal"),
+        valid=_str_option(ctx, options, "valid_signal"),
+        valid_values=_int_list(ctx, options, "valid_values"),
+        invalid_values=_int_list(ctx, options, "invalid_values"),
+        azimuth_rad=unit == "rad",
+        prob_exist=prob,
+        prob_exist_max=_positive(ctx, options, "prob_exist_max", 100.0),
     )
     if sig.valid is not None and sig.valid_values is None and sig.invalid_values is None:
         sig = replace(sig, valid_values=(1,))
-    needed = [s for s in (x, y, rng, az, vx, vy, sig.range_rate, sig.rcs, sig.id, sig.valid) if s]
+    needed = [
+        s for s in (x, y, rng, az, *velocity.values(), sig.rcs, sig.id, sig.valid) if s is not None
+    ]
     layouts = []
     for m in msgs:
         lay = MessageLayout.from_message(m)
@@ -570,37 +846,65 @@ def _load_generic(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) ->
         if missing:
             raise InputError(dbc_path, f"{m.name} lacks signal(s) {', '.join(missing)}")
         layouts.append(lay)
+    qlayouts: list[MessageLayout | None] = [None] * len(msgs)
+    if qmsgs is not None:
+        for i, m in enumerate(qmsgs):
+            lay = MessageLayout.from_message(m)
+            if prob not in lay:
+                raise InputError(dbc_path, f"{m.name} lacks signal {prob}")
+            qlayouts[i] = lay
 
-    of_msg = options.get("sensor_of_message")
+    of_msg = _sensor_map(ctx, options, sensor_ids)
     shift = options.get("sensor_id_shift")
-    objects: list[GenericMessage] = []
+    if of_msg is not None and shift is not None:
+        raise ctx.bad("give sensor_of_message or sensor_id_shift, not both")
+    # (sensor, slot, shift in ids) of every object message this bus carries
+    plan: list[tuple[int, int, int]] = []
     if of_msg is not None:
-        if not isinstance(of_msg, dict):
-            raise _bad("sensor_of_message must be a table {MESSAGE = sensor id}")
-        for slot, (m, lay) in enumerate(zip(msgs, layouts, strict=True)):
+        for slot, m in enumerate(msgs):
             s = of_msg.get(m.name, sensor_ids[0] if len(sensor_ids) == 1 else None)
-            if s is None:
-                raise _bad(f"sensor_of_message does not name {m.name}")
-            if s not in sensor_ids:
-                raise _bad(f"sensor_of_message: {m.name} = {s} is not a sensor in the file")
-            objects.append(GenericMessage(message_key(m), int(s), slot, lay))
+            if s is not None:
+                plan.append((s, slot, 0))
+        silent = [s for s in sensor_ids if s not in {p[0] for p in plan}]
+        if silent:
+            raise ctx.bad(
+                f"sensor {silent[0]} sends none of the object messages: name it in "
+                "sensor_of_message"
+            )
     elif shift is not None:
         if isinstance(shift, bool) or not isinstance(shift, int) or shift <= 0:
-            raise _bad("sensor_id_shift must be a positive integer (16 for 0x10)")
-        for s in sensor_ids:
-            for slot, (m, lay) in enumerate(zip(msgs, layouts, strict=True)):
-                key = shifted_key(message_key(m), shift * s)
-                if key is None:
-                    raise _bad(f"sensor_id_shift: {m.name} of sensor {s} is past the CAN ids")
-                objects.append(GenericMessage(key, s, slot, lay))
+            raise ctx.bad("sensor_id_shift must be a positive integer (16 for 0x10)")
+        plan = [(s, slot, shift * s) for s in sensor_ids for slot in range(len(msgs))]
     elif len(sensor_ids) == 1:
-        for slot, (m, lay) in enumerate(zip(msgs, layouts, strict=True)):
-            objects.append(GenericMessage(message_key(m), sensor_ids[0], slot, lay))
+        plan = [(sensor_ids[0], slot, 0) for slot in range(len(msgs))]
     else:
-        raise _bad("several sensors: say which sends what (sensor_of_message or sensor_id_shift)")
-    ids = [o.can_id for o in objects]
+        raise ctx.bad(
+            f"sensors {', '.join(map(str, sensor_ids))} on one bus: if they are on separate "
+            "buses, name each one's channel in [[radar.sensors]]; else say which sends what "
+            "(sensor_of_message or sensor_id_shift)"
+        )
+    objects: list[GenericMessage] = []
+    fix = "give each sensor its own channel ([[radar.sensors]] channel), or sensor_of_message"
+    for s, slot, dk in plan:
+        m, lay = msgs[slot], layouts[slot]
+        key = shifted_key(message_key(m), dk)
+        if key is None:
+            raise ctx.bad(f"sensor_id_shift: {m.name} of sensor {s} is past the CAN ids")
+        if dk:
+            what = f"sensor_id_shift = {shift} puts sensor {s}'s {m.name}"
+            _collision(ctx, what, key, dbc_keys, dbc_path, fix)
+        qid = None
+        if qmsgs is not None:
+            qid = shifted_key(message_key(qmsgs[slot]), dk)
+            if qid is None:
+                raise ctx.bad(f"sensor_id_shift: {qmsgs[slot].name} of sensor {s} is past the ids")
+            if dk:
+                what = f"sensor_id_shift = {shift} puts sensor {s}'s {qmsgs[slot].name}"
+                _collision(ctx, what, qid, dbc_keys, dbc_path, fix)
+        objects.append(GenericMessage(key, int(s), slot, lay, qid, qlayouts[slot]))
+    ids = [o.can_id for o in objects] + [o.quality_id for o in objects if o.quality_id]
     if len(set(ids)) != len(ids):
-        raise _bad("two object messages share a CAN id (check sensor_id_shift)")
+        raise ctx.bad("two object (or quality) messages share a CAN id: check sensor_id_shift")
     return RadarProfile(
         name=GENERIC,
         kind=GENERIC,
@@ -609,5 +913,81 @@ def _load_generic(dbc_path: Path, sensor_ids: tuple[int, ...], options: dict) ->
         dbc_path=dbc_path,
         objects=tuple(objects),
         generic=sig,
-        cycle_gap_s=_positive(options, "cycle_gap_s", 0.02),
+        cycle_gap_s=_positive(ctx, options, "cycle_gap_s", 0.02),
+    )
+
+
+_POINTS_NAME = re.compile(r"RADAR_POINTS_0x([0-9a-fA-F]+)")
+
+
+def _load_points(
+    ctx: _Ctx, dbc_path: Path, sensor_ids: tuple[int, ...], options: dict
+) -> RadarProfile:
+    db = ctx.load_dbc(dbc_path)
+    by_key = {message_key(m): m for m in db.messages}
+    groups = []  # (points message, meta, crc)
+    for m in sorted(db.messages, key=lambda m: m.frame_id):
+        if not _POINTS_NAME.fullmatch(m.name):
+            continue
+        key = message_key(m)
+        meta, crc = by_key.get(shifted_key(key, -1) or -1), by_key.get(shifted_key(key, 3) or -1)
+        if meta is None or crc is None:
+            raise InputError(
+                dbc_path,
+                f"{m.name} has no metadata message at its id - 1 or no checksum message at "
+                "its id + 3",
+            )
+        groups.append((m, meta, crc))
+    if not groups:
+        raise InputError(dbc_path, "no RADAR_POINTS_0x<id> message (the Mando corner radar's)")
+    wanted = ["MESSAGE_ID"] + [
+        f"POINT_{k}_{s}" for k in range(1, POINTS_PER_FRAME + 1) for s in POINT_SIGNALS
+    ]
+    of_msg = _sensor_map(ctx, options, sensor_ids)
+    if of_msg is not None:
+        unknown = [n for n in of_msg if n not in {g[0].name for g in groups}]
+        if unknown:
+            raise ctx.bad(
+                f"sensor_of_message names {unknown[0]}, not a points message of "
+                f"{dbc_path.name} ({', '.join(g[0].name for g in groups)})"
+            )
+        chosen = [(of_msg[g[0].name], g) for g in groups if g[0].name in of_msg]
+    else:
+        if len(sensor_ids) > len(groups):
+            raise ctx.bad(
+                f"{len(sensor_ids)} sensors on one bus but {dbc_path.name} has {len(groups)} "
+                "point groups: give the sensors their channels"
+            )
+        chosen = list(zip(sensor_ids, groups, strict=False))
+    silent = sorted(set(sensor_ids) - {s for s, _ in chosen})
+    if silent:
+        raise ctx.bad(f"sensor {silent[0]} sends no points message: name it in sensor_of_message")
+    out = []
+    for s, (pm, meta, crc) in chosen:
+        pl = MessageLayout.from_message(pm)
+        ml = MessageLayout.from_message(meta)
+        cl = MessageLayout.from_message(crc)
+        missing = [w for w in wanted if w not in pl]
+        if missing:
+            raise InputError(dbc_path, f"{pm.name} lacks signal(s) {', '.join(missing[:4])}")
+        if "RADAR_POINT_COUNT" not in ml:
+            raise InputError(dbc_path, f"{meta.name} lacks signal RADAR_POINT_COUNT")
+        if "CRC16" not in cl:
+            raise InputError(dbc_path, f"{crc.name} lacks signal CRC16")
+        out.append(
+            PointGroup(int(s), message_key(meta), message_key(pm), message_key(crc), ml, pl, cl,
+                       pm.name)
+        )  # fmt: skip
+    side = options.get("y_positive", "left")
+    if side not in ("left", "right"):
+        raise ctx.bad(f'y_positive must be "left" or "right", not {side!r}')
+    return RadarProfile(
+        name=POINTS,
+        kind=POINTS,
+        sensor_ids=sensor_ids,
+        db=db,
+        dbc_path=dbc_path,
+        cycle_timeout_s=_positive(ctx, options, "cycle_timeout_s", POINTS_TIMEOUT_S),
+        points=tuple(sorted(out, key=lambda g: g.sensor)),
+        y_sign=1.0 if side == "left" else -1.0,
     )

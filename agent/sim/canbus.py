@@ -46,10 +46,19 @@ class Frames:
     t: np.ndarray  # float64, host receive time
     can_id: np.ndarray  # int64
     dlc: np.ndarray  # int64
-    data: np.ndarray  # uint8 [n, 8]
+    data: np.ndarray  # uint8 [n, 8] ([n, 64] with CAN FD frames)
+    channel: np.ndarray | None = None  # int64 index into channels; None: all on channels[0]
+    channels: tuple[str, ...] = ("can0",)
+    fd: np.ndarray | None = None  # bool, CAN FD frames; None: all classic
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+    def iface(self) -> str | np.ndarray:
+        """The interface name of every frame (one name when they share one)."""
+        if self.channel is None or len(self.channels) == 1:
+            return self.channels[0]
+        return np.array(self.channels, dtype=object)[self.channel]
 
 
 class _Db:

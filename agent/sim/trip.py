@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.radar.profile import CONTI, load_radars
 from agent.sim.canbus import BusParams, Frames, build_frames
+from agent.sim.encoders import vendor_frames
 from agent.sim.gps_model import GpsOutput, GpsParams, simulate_gps
 from agent.sim.radar_model import (
     RadarCycles,
@@ -25,7 +27,7 @@ from agent.sim.radar_model import (
 )
 from agent.sim.scenes import Scene, SceneOptions, build_scene
 from agent.sim.writer import write_trip
-from agent.vehicle import SensorMount
+from agent.vehicle import SensorMount, VehicleConfig, load_vehicle
 
 
 def _version() -> str:
@@ -62,13 +64,18 @@ def simulate(
     bus: BusParams | None = None,
     gps: GpsParams | None = None,
     sensors: tuple[SensorMount, ...] | None = None,
+    vehicle: VehicleConfig | None = None,
 ) -> SimResult:
     """Runs the scene's models (no files). ``sensors``: another radar layout than the
-    probe's six (agent.sim.probe), written to the trip's vehicle.toml as well."""
+    probe's six (agent.sim.probe), written to the trip's vehicle.toml as well. ``vehicle``:
+    another car altogether (a vehicle file's): its sensors, antenna and radar profile; the
+    radar frames are then encoded in its profile's format (agent.sim.encoders)."""
     radar = radar or RadarParams()
     bus = bus or BusParams()
     gps = gps or GpsParams()
     scene = build_scene(scene_name, opt)
+    if vehicle is not None:
+        scene.vehicle = vehicle
     if sensors is not None:
         scene.vehicle = dataclasses.replace(scene.vehicle, sensors=tuple(sensors))
     traj = scene.trajectory
@@ -78,9 +85,16 @@ def simulate(
     cycles, reports = RadarSimulator(scene, radar).run(_rng(opt.seed, "radar"))
     te = np.arange(traj.t_start, traj.t_end, 0.01)
     _, _, _, v, w = traj.at(te)
-    frames = build_frames(
-        cycles, reports, te, v, w, traj.t_start, traj.t_end, host_offset, _rng(opt.seed, "bus"), bus
-    )
+    if scene.vehicle.radar.name == CONTI:
+        frames = build_frames(
+            cycles, reports, te, v, w, traj.t_start, traj.t_end, host_offset,
+            _rng(opt.seed, "bus"), bus, dbc_path=scene.vehicle.radar.dbc,
+        )  # fmt: skip
+    else:
+        setup = load_radars(scene.vehicle.radar, scene.vehicle.sensors)
+        frames = vendor_frames(
+            scene.vehicle, setup, cycles, reports, host_offset, _rng(opt.seed, "bus"), bus
+        )
     g = simulate_gps(
         traj,
         scene.vehicle.antenna_x_m,
@@ -100,6 +114,7 @@ def simulate(
         "seed": opt.seed,
         "parameters": scene.params,
         "radar": asdict(radar),
+        "radar_profile": scene.vehicle.radar.name,
         "bus": asdict(bus),
         "gps": asdict(gps),
         "utm_epsg": scene.proj.epsg,
@@ -133,10 +148,14 @@ def simulate_to_dir(
     bus: BusParams | None = None,
     gps: GpsParams | None = None,
     sensors: tuple[SensorMount, ...] | None = None,
+    vehicle_file: str | Path | None = None,
 ) -> SimResult:
-    """Simulates and writes the trip directory."""
-    res = simulate(scene_name, opt, radar, bus, gps, sensors)
+    """Simulates and writes the trip directory. ``vehicle_file``: the car (see simulate);
+    the file is copied into the trip as its vehicle.toml, and its DBC beside it."""
+    vehicle = load_vehicle(vehicle_file) if vehicle_file is not None else None
+    res = simulate(scene_name, opt, radar, bus, gps, sensors, vehicle)
     res.sizes = write_trip(
-        Path(out_dir), res.scene, res.frames, res.gps.lines, res.passed, res.meta
-    )
+        Path(out_dir), res.scene, res.frames, res.gps.lines, res.passed, res.meta,
+        vehicle_file=None if vehicle_file is None or sensors is not None else Path(vehicle_file),
+    )  # fmt: skip
     return res

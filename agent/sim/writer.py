@@ -9,6 +9,8 @@ reproduce it.
 from __future__ import annotations
 
 import json
+import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +22,25 @@ from agent.vehicle import vehicle_to_toml
 FILES = ("radar.log", "gps.nmea", "vehicle.toml", "map.geojson", "truth.json", "simulation.json")
 
 
-def write_radar_log(path: Path, frames: Frames, iface: str = "can0") -> int:
-    return write_candump(path, frames.t, frames.can_id, frames.data, dlc=frames.dlc, iface=iface)
+def write_radar_log(path: Path, frames: Frames) -> int:
+    """The frames as candump -L, each on its own bus's interface name."""
+    return write_candump(
+        path, frames.t, frames.can_id, frames.data, dlc=frames.dlc, iface=frames.iface(),
+        fd=frames.fd,
+    )  # fmt: skip
+
+
+def copy_vehicle_file(vehicle_file: Path, out_dir: Path) -> None:
+    """vehicle.toml as the file is, and the DBC it names where it will look for it (the
+    name relative to the vehicle file; an absolute one stays where it is)."""
+    text = Path(vehicle_file).read_text(encoding="utf-8")
+    (out_dir / "vehicle.toml").write_text(text, encoding="utf-8")
+    dbc = tomllib.loads(text).get("radar", {}).get("dbc")
+    if isinstance(dbc, str) and not Path(dbc).is_absolute():
+        src = Path(vehicle_file).parent / dbc
+        dst = out_dir / dbc
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
 
 
 def write_nmea(path: Path, lines: list[str]) -> int:
@@ -91,14 +110,24 @@ def write_truth(path: Path, scene, passed: list[str]) -> None:
 
 
 def write_trip(
-    out_dir: Path, scene, frames: Frames, gps_lines: list[str], passed: list[str], meta: dict
+    out_dir: Path,
+    scene,
+    frames: Frames,
+    gps_lines: list[str],
+    passed: list[str],
+    meta: dict,
+    vehicle_file: Path | None = None,
 ) -> dict[str, int]:
-    """Writes the trip; returns the size in bytes of each file written."""
+    """Writes the trip; returns the size in bytes of each file written. ``vehicle_file``:
+    the vehicle file to copy as vehicle.toml (byte for byte), with the DBC it names."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_radar_log(out_dir / "radar.log", frames)
     write_nmea(out_dir / "gps.nmea", gps_lines)
-    (out_dir / "vehicle.toml").write_text(vehicle_to_toml(scene.vehicle), encoding="utf-8")
+    if vehicle_file is not None:
+        copy_vehicle_file(vehicle_file, out_dir)
+    else:
+        (out_dir / "vehicle.toml").write_text(vehicle_to_toml(scene.vehicle), encoding="utf-8")
     write_map(out_dir / "map.geojson", scene)
     write_truth(out_dir / "truth.json", scene, passed)
     (out_dir / "simulation.json").write_text(
