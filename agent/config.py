@@ -24,6 +24,9 @@ class AgentConfig:
     state_dir: Path | None = None
     can_interface: str = "socketcan"
     can_channel: str = "can0"
+    # The interface that carries each channel the vehicle file's sensors name (default: the
+    # interface of that name).
+    can_channels: dict[str, str] = field(default_factory=dict)
     can_bitrate: int | None = None
     gps_source: str = "serial"  # serial | gpsd | none
     gps_device: str = "/dev/ttyUSB0"
@@ -51,6 +54,12 @@ def _nonempty(v) -> bool:
     return bool(v.strip())
 
 
+def _interface_map(v) -> bool:
+    return all(
+        isinstance(x, str) and x.strip() and not any(c.isspace() for c in x) for x in v.values()
+    )
+
+
 _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
     "vehicle": {"file": ("vehicle_file", (str,), _nonempty)},
     "map": {"file": ("map_file", (str,), None)},
@@ -59,6 +68,7 @@ _KEYS: dict[str, dict[str, tuple[str, tuple, object]]] = {
         "interface": ("can_interface", (str,), _nonempty),
         "channel": ("can_channel", (str,), _nonempty),
         "bitrate": ("can_bitrate", (int,), _positive),
+        "channels": ("can_channels", (dict,), _interface_map),
     },
     "gps": {
         "source": ("gps_source", (str,), lambda v: v in ("serial", "gpsd", "none")),
@@ -80,6 +90,7 @@ _WANT = {
     "baud": "a positive integer",
     "port": "a port number 1..65535",
     "loss_s": "a positive number of seconds",
+    "channels": 'a table {CHANNEL = "IFACE"} of interface names',
 }
 
 

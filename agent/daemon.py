@@ -200,6 +200,15 @@ class Daemon:
                 return
             time.sleep(0.02)
         for r in cans:
+            if getattr(r, "fd", False) and getattr(r, "interface", "") == "socketcan":
+                from agent.interfaces.socketcan import CAN_MTU, mtu_of
+
+                if mtu_of(r.channel) == CAN_MTU:
+                    self.log(
+                        f"parkagent: warning: {r.channel} carries classic CAN only (MTU 16) "
+                        "but the radar sends CAN FD frames: none will arrive; bring it up "
+                        f"as CAN FD (ip link set {r.channel} mtu 72, or type can ... fd on)"
+                    )
             buf = getattr(r, "rcvbuf_bytes", None)
             if buf is not None and buf < SMALL_RCVBUF:
                 # Without CAP_NET_ADMIN (the systemd unit drops it) the socket gets at most

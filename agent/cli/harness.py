@@ -73,7 +73,7 @@ from pathlib import Path
 from agent.can_frames import CAN_EFF_FLAG, split_key
 from agent.errors import InputError
 from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
-from agent.interfaces.socketcan import SO_RCVBUFFORCE
+from agent.interfaces.socketcan import CANFD_MTU, SO_RCVBUFFORCE
 
 VM_HINT = (
     "this kernel has no CAN (vcan): run the harness inside the test VM, e.g. "
@@ -183,6 +183,17 @@ def run(args: argparse.Namespace) -> int:
 # ================================================================ environment: vcan
 
 
+def _radar_of(vehicle_file: Path, load_vehicle):
+    v = load_vehicle(vehicle_file)
+    return v.radar, v.sensors
+
+
+def copy_vehicle_file(src: Path, out_dir: Path) -> None:
+    from agent.sim.writer import copy_vehicle_file as copy
+
+    copy(src, out_dir)
+
+
 def _sysfs(iface: str, name: str) -> str | None:
     try:
         return (Path("/sys/class/net") / iface / name).read_text().strip()
@@ -190,8 +201,9 @@ def _sysfs(iface: str, name: str) -> str | None:
         return None
 
 
-def bring_up_vcan(channel: str) -> str:
-    """Makes ``channel`` a live CAN interface (creating a vcan of that name if missing);
+def bring_up_vcan(channel: str, fd: bool = False) -> str:
+    """Makes ``channel`` a live CAN interface (creating a vcan of that name if missing),
+    with ``fd`` one that carries CAN FD frames (MTU 72; a vcan's MTU is set while down);
     returns what was done. HarnessEnvError with a clear reason where it cannot be had."""
     if not hasattr(socket, "AF_CAN"):
         raise HarnessEnvError(f"this Python has no socket.AF_CAN; {VM_HINT}")
@@ -216,6 +228,16 @@ def bring_up_vcan(channel: str) -> str:
         done = "created"
     elif _sysfs(channel, "type") != "280":
         raise HarnessEnvError(f"{channel} exists but is not a CAN interface")
+    if fd and _sysfs(channel, "mtu") != str(CANFD_MTU):
+        for cmd in (["down"], ["mtu", str(CANFD_MTU)]):
+            r = subprocess.run(
+                ["ip", "link", "set", channel, *cmd], capture_output=True, text=True, check=False
+            )
+            if r.returncode != 0:
+                raise HarnessEnvError(
+                    f"`ip link set {channel} {' '.join(cmd)}` failed: {r.stderr.strip()}"
+                )
+        done += ", CAN FD (mtu 72)"
     flags = _sysfs(channel, "flags")
     if flags is None or not int(flags, 16) & 1:
         r = subprocess.run(
@@ -436,7 +458,7 @@ class DaemonProcess:
 
 
 def daemon_argv(
-    channel: str,
+    channel: str | list[str],
     gps_link: Path | None,
     state_dir: Path,
     vehicle: Path,
@@ -445,7 +467,9 @@ def daemon_argv(
     interface: str = "socketcan",
     extra: list[str] | None = None,
 ) -> list[str]:
-    argv = [sys.executable, "-m", "agent", "run", "--channel", channel, "--interface", interface]
+    argv = [sys.executable, "-m", "agent", "run", "--interface", interface]
+    for ch in [channel] if isinstance(channel, str) else channel:
+        argv += ["--channel", ch]
     argv += ["--state-dir", str(state_dir), "--vehicle", str(vehicle)]
     if stall_map is not None:
         argv += ["--map", str(stall_map)]
@@ -631,7 +655,7 @@ def stretch_trip(trip, rate: float, out_dir: Path):
                 dst.write(f"({anchor_host + (th - anchor_host) / rate:.6f}) {text}\n")
             else:
                 dst.write(text + "\n")
-    shutil.copyfile(trip.vehicle, out_dir / "vehicle.toml")
+    copy_vehicle_file(trip.vehicle, out_dir)
     if trip.map is not None:
         shutil.copyfile(trip.map, out_dir / "map.geojson")
     return find_trip(out_dir)
@@ -662,7 +686,7 @@ def slice_trip(src: str | Path, dst: str | Path, seconds: float) -> Path:
             th, _ = split_prefix(raw)
             if th is None or th < t0 + seconds:
                 out.write(raw + "\n")
-    shutil.copyfile(files.vehicle, dst / "vehicle.toml")
+    copy_vehicle_file(files.vehicle, dst)
     if files.map is not None:
         shutil.copyfile(files.map, dst / "map.geojson")
     return dst
@@ -708,6 +732,14 @@ def radar_frames(radar_path: Path):
     return FrameBatch.concat(list(read_can_log(radar_path, SkipCounter())))
 
 
+def bus_interfaces(base: str, names: list[str]) -> dict[str, str]:
+    """The vcan interface that carries each named bus: ``base`` for the first (sorted),
+    then base's number counted up (vcan0, vcan1, ...)."""
+    m = re.fullmatch(r"(.*?)(\d*)", base)
+    stem, num = m.group(1), int(m.group(2) or 0)
+    return {name: f"{stem}{num + k}" for k, name in enumerate(sorted(names))}
+
+
 def candump_interfaces(radar_path: Path, limit: int = 5000) -> list[str]:
     names: list[str] = []
     with open(radar_path, errors="replace") as f:
@@ -728,9 +760,12 @@ class FrameObserver(threading.Thread):
     every frame canplayer sends. The first one fixes the playback's start (t0); the rest
     give canplayer's timing error against the log."""
 
-    def __init__(self, channel: str):
+    def __init__(self, channel: str, fd: bool = False):
         super().__init__(name=f"observe-{channel}", daemon=True)
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        self.mtu = CANFD_MTU if fd else 16
+        if fd:  # CAN FD frames reach only a socket that asks for them
+            self.sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FD_FRAMES, 1)
         with contextlib.suppress(OSError):
             self.sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 16 << 20)
         self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
@@ -748,7 +783,7 @@ class FrameObserver(threading.Thread):
         anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
         while not self._halt.is_set():
             try:
-                _frame, ancdata, _f, _a = self.sock.recvmsg(16, anc)
+                _frame, ancdata, _f, _a = self.sock.recvmsg(self.mtu, anc)
             except TimeoutError:
                 continue
             except OSError:
@@ -1033,10 +1068,22 @@ def run_trip(
     if original.radar.suffix != ".log":
         raise InputError(original.radar, "the harness plays candump -L logs (radar.log)")
     socketcan = interface == "socketcan"
+    from agent.radar.profile import load_radars
+    from agent.vehicle import load_vehicle
+
+    radars = load_radars(*_radar_of(original.vehicle, load_vehicle))
+    named = [b.channel for b in radars.buses if b.channel is not None]
+    # The vehicle's buses, each on a vcan of its own (vcan0, vcan1...), or the one bus.
+    buses = bus_interfaces(channel, named) if named else {None: channel}
     if socketcan:
         if shutil.which("canplayer") is None:
             raise HarnessEnvError("no `canplayer` (apt-get install can-utils)")
-        log(f"{channel}: {bring_up_vcan(channel)}")
+        for iface in buses.values():
+            log(f"{iface}: {bring_up_vcan(iface, fd=radars.needs_fd)}")
+    elif named and len(named) > 1:
+        raise InputError(
+            original.vehicle, f"several buses ({', '.join(named)}) play on SocketCAN only"
+        )
     workdir = Path(work) if work else Path(tempfile.mkdtemp(prefix="parkagent-harness-"))
     workdir.mkdir(parents=True, exist_ok=True)
     trip = original
@@ -1050,9 +1097,10 @@ def run_trip(
     # The trip ends with SIGTERM, as the offline replay's input ends: the GPS-loss rule
     # (which closes a segment 3 s after the last fix) is not to race the harness's wait for
     # the last frames; a GPS outage inside a trip still cuts the segment (segmenter).
+    channel_args = [f"{n}={i}" for n, i in buses.items()] if named else [channel]
     daemon = DaemonProcess(
-        daemon_argv(channel, pty.link, state, trip.vehicle, trip.map, stats_path, interface,
-                    extra=["--gps-loss", "60"]),
+        daemon_argv(channel_args, pty.link, state, trip.vehicle, trip.map, stats_path,
+                    interface, extra=["--gps-loss", "60"]),
         echo=echo,
     )  # fmt: skip
     observer = player = gps_player = canplayer = None
@@ -1072,8 +1120,13 @@ def run_trip(
         from agent.pipeline import FrontEnd
         from agent.vehicle import load_vehicle
 
-        profile_ids = FrontEnd(load_vehicle(trip.vehicle)).profile.can_ids()
-        expected = int(np.isin(frames.can_id, np.asarray(profile_ids, np.uint32)).sum())
+        setup = FrontEnd(load_vehicle(trip.vehicle)).radars
+        expected = 0
+        names = frames.channel_names()
+        for bus in setup.buses:
+            on_bus = np.ones(len(frames), bool) if bus.channel is None else names == bus.channel
+            wanted = np.isin(frames.can_id, np.asarray(bus.can_ids(), np.uint32))
+            expected += int((on_bus & wanted).sum())
         schedule = gps_schedule(trip.gps, float(frames.t[0]))
         left = timeout_s - (time.monotonic() - t_begin)
         if not daemon.wait_ready(left):
@@ -1083,11 +1136,16 @@ def run_trip(
         log(f"daemon ready after {time.monotonic() - t_begin:.1f} s; playing at rate {rate}")
         t_play = time.monotonic()
         if socketcan:
-            observer = FrameObserver(channel)
+            # The bus of the log's first frame: its first frame on the wire is t0.
+            first = str(frames.channel_names()[0]) if named else None
+            observer = FrameObserver(buses.get(first, channel), fd=radars.needs_fd)
             observer.start()
             gps_player = GpsPlayer(pty, schedule, observer.wait_t0)
             gps_player.start()
-            maps = [f"{channel}={name}" for name in candump_interfaces(trip.radar)]
+            if named:
+                maps = [f"{i}={n}" for n, i in buses.items()]
+            else:
+                maps = [f"{channel}={name}" for name in candump_interfaces(trip.radar)]
             canplayer = subprocess.Popen(
                 ["canplayer", "-I", str(trip.radar), *maps],
                 stdout=subprocess.PIPE,

@@ -21,14 +21,21 @@ def add_parser(sub) -> None:
         "record",
         help="record the CAN bus and the GPS into a trip directory",
         description=(
-            "Records every frame on the CAN interface (candump -L format, as canplayer "
-            "reads it) and every NMEA line from the serial receiver, stamped with the host "
-            "receive time, into DIR/radar.log and DIR/gps.nmea, flushed as they come. "
-            "Stops on SIGINT/SIGTERM or after --duration seconds."
+            "Records every frame on the CAN interfaces (candump -L format, as canplayer "
+            "reads it, each frame with its interface's name; CAN FD frames as ##) and every "
+            "NMEA line from the serial receiver, stamped with the host receive time, into "
+            "DIR/radar.log and DIR/gps.nmea, flushed as they come. Stops on SIGINT/SIGTERM "
+            "or after --duration seconds."
         ),
     )
     p.add_argument("--out", required=True, metavar="DIR", help="the trip directory to write")
-    p.add_argument("--channel", default="can0", metavar="IFACE")
+    p.add_argument(
+        "--channel",
+        action="append",
+        metavar="IFACE",
+        help="a CAN interface (repeat for several buses; default can0); classic and CAN FD "
+        "frames are recorded",
+    )
     p.add_argument("--interface", default="socketcan", metavar="NAME")
     p.add_argument("--gps-device", metavar="DEV", help="serial NMEA receiver")
     p.add_argument("--baud", type=int, default=9600)
@@ -42,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     import can  # noqa: F401 - loaded here, not in the reader thread while frames go by
 
     from agent.interfaces.socketcan import CanReader
-    from agent.io.candump import format_candump
+    from agent.io.candump import write_frames
 
     out = Path(args.out)
     try:
@@ -55,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
                 raise InputError(given, "no such file")
             shutil.copyfile(given, out / name)
     inbox: queue.Queue = queue.Queue(maxsize=8192)
-    readers = [CanReader(args.channel, None, inbox, args.interface)]
+    channels = args.channel or ["can0"]
+    readers = [CanReader(ch, None, inbox, args.interface, fd=True) for ch in channels]
+    cans = list(readers)
     if args.gps_device:
         from agent.interfaces.serialgps import SerialGpsReader
 
@@ -70,17 +79,19 @@ def run(args: argparse.Namespace) -> int:
         # Ready once the bus is open: a missing interface is retried (and said so), and
         # nothing is "recording" before it is.
         t_say = time.monotonic() + 2.0
-        while not readers[0].connected.is_set() and not stop.is_set():
+        while not all(r.connected.is_set() for r in cans) and not stop.is_set():
             if time.monotonic() > t_say:
-                print(
-                    f"parkagent: waiting for {args.channel}: {readers[0].last_error}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+                for r in cans:
+                    if not r.connected.is_set():
+                        print(
+                            f"parkagent: waiting for {r.channel}: {r.last_error}",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                 t_say = float("inf")
             stop.wait(0.02)
         deadline = time.monotonic() + args.duration if args.duration else None
-        print(f"parkagent: recording {args.channel} into {out}", file=sys.stderr, flush=True)
+        print(f"parkagent: recording {', '.join(channels)} into {out}", file=sys.stderr, flush=True)
         print("parkagent: ready", file=sys.stderr, flush=True)
 
         def drain(timeout: float) -> None:
@@ -95,12 +106,7 @@ def run(args: argparse.Namespace) -> int:
                 wrote = True
                 kind, payload = item
                 if kind == "frames":
-                    radar.write(
-                        format_candump(
-                            payload.t, payload.can_id, payload.data, dlc=payload.dlc,
-                            iface=args.channel,
-                        )
-                    )  # fmt: skip
+                    write_frames(radar, payload)
                     frames += len(payload)
                 elif kind == "nmea":
                     gps.write("".join(line + "\n" for line in payload))

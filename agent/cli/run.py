@@ -34,7 +34,14 @@ def add_parser(sub) -> None:
     p.add_argument("--vehicle", metavar="FILE", help="the vehicle file")
     p.add_argument("--map", metavar="FILE", help="the stall map (GeoJSON)")
     p.add_argument("--interface", metavar="NAME", help="python-can interface (socketcan)")
-    p.add_argument("--channel", metavar="IFACE", help="CAN interface, e.g. can0 or vcan0")
+    p.add_argument(
+        "--channel",
+        action="append",
+        metavar="IFACE|NAME=IFACE",
+        help="CAN interface, e.g. can0 or vcan0; where the vehicle file's sensors name their "
+        "channels, NAME=IFACE opens IFACE for the channel NAME (repeat per bus; by default "
+        "each channel is the interface of its name)",
+    )
     p.add_argument("--gps-device", metavar="DEV", help="serial NMEA receiver, e.g. /dev/ttyUSB0")
     p.add_argument("--baud", type=int, metavar="N", help="serial baud rate (e.g. 4800..115200)")
     p.add_argument("--gpsd", metavar="HOST:PORT", help="read TPV reports from gpsd instead")
@@ -77,6 +84,40 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def can_readers(cfg, radars, inbox, where) -> list:
+    """One reader per CAN bus: the configured channel when the vehicle file's sensors name
+    none, else one per channel they name (opened as the interface the [can] channels table
+    or --channel NAME=IFACE maps it to, its frames labelled with the vehicle's name)."""
+    from agent.interfaces.socketcan import CanReader
+
+    buses = radars.buses
+    if buses[0].channel is None:
+        if cfg.can_channels:
+            names = ", ".join(sorted(cfg.can_channels))
+            raise InputError(
+                where, f"channels {names} are mapped but no [[radar.sensors]] names a channel"
+            )
+        return [
+            CanReader(
+                cfg.can_channel, radars.can_ids(), inbox, cfg.can_interface,
+                bitrate=cfg.can_bitrate, fd=radars.needs_fd,
+            )
+        ]  # fmt: skip
+    unknown = sorted(set(cfg.can_channels) - {b.channel for b in buses})
+    if unknown:
+        known = ", ".join(b.channel for b in buses)
+        raise InputError(
+            where, f"channel(s) {', '.join(unknown)} mapped, but the sensors name only {known}"
+        )
+    return [
+        CanReader(
+            cfg.can_channels.get(b.channel, b.channel), b.can_ids(), inbox, cfg.can_interface,
+            bitrate=cfg.can_bitrate, fd=b.needs_fd, label=b.channel,
+        )
+        for b in buses
+    ]  # fmt: skip
+
+
 def apply_flags(cfg, args: argparse.Namespace):
     if args.vehicle:
         cfg.vehicle_file = Path(args.vehicle)
@@ -84,8 +125,15 @@ def apply_flags(cfg, args: argparse.Namespace):
         cfg.map_file = Path(args.map)
     if args.interface:
         cfg.can_interface = args.interface
-    if args.channel:
-        cfg.can_channel = args.channel
+    specs = [args.channel] if isinstance(args.channel, str) else (args.channel or [])
+    for spec in specs:
+        name, eq, iface = spec.partition("=")
+        if not eq:
+            cfg.can_channel = spec
+        elif name and iface and not any(c.isspace() for c in spec):
+            cfg.can_channels = {**cfg.can_channels, name: iface}
+        else:
+            raise InputError(None, f"--channel wants IFACE or NAME=IFACE, not {spec!r}")
     if args.gps_device:
         cfg.gps_source, cfg.gps_device = "serial", args.gps_device
     if args.baud is not None:
@@ -178,7 +226,6 @@ def run(args: argparse.Namespace) -> int:
 
     from agent.daemon import INBOX_BATCHES, Daemon, DaemonParts
     from agent.errors import SkipCounter
-    from agent.interfaces.socketcan import CanReader
     from agent.io.stallmap import load_stall_map
     from agent.pipeline import FrontEnd, SegmentProcessor
     from agent.sdnotify import Notifier
@@ -219,15 +266,7 @@ def run(args: argparse.Namespace) -> int:
         seq = SeqCounter(state_dir, vehicle.vehicle_id, floor=floor)
         processor = SegmentProcessor(vehicle, stall_map, seq_source=seq.next)
         inbox: queue.Queue = queue.Queue(maxsize=INBOX_BATCHES)
-        readers = [
-            CanReader(
-                cfg.can_channel,
-                front.profile.can_ids(),
-                inbox,
-                cfg.can_interface,
-                bitrate=cfg.can_bitrate,
-            )
-        ]
+        readers = can_readers(cfg, front.radars, inbox, cfg.vehicle_file)
         if cfg.gps_source == "serial":
             from agent.interfaces.serialgps import SerialGpsReader
 

@@ -18,6 +18,12 @@ for it; neither error frames nor the interface's counters show it). Other python
 interfaces (pcan, kvaser, virtual, udp_multicast...) are read through ``bus.recv()`` and
 their ids matched here (python-can's software filters would drop the error frames too).
 
+CAN FD (``fd=True``, for a profile whose messages are longer than 8 bytes): python-can
+enables CAN_RAW_FD_FRAMES on the socket, which then hands over struct canfd_frame records
+(CANFD_MTU, 72 bytes) as well as classic ones (16); the interface itself must carry them
+(``ip link set can0 mtu 72``; ``mtu_of`` tells what it has). Every batch carries the
+reader's channel name, so the frames of several buses (one reader each) stay apart.
+
 Faults it survives, and how:
 - the interface going down: the socket reports ENETDOWN once, then is silent until the
   link is up again, when the same socket receives again (seen on vcan): counted as
@@ -52,6 +58,7 @@ from agent.can_frames import (
     CAN_EFF_FLAG,
     CAN_EFF_MASK,
     CAN_SFF_MASK,
+    FD_BYTES,
     FrameBatch,
     frame_key,
     split_key,
@@ -62,6 +69,7 @@ from agent.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS, MultiRecv
 CAN_RTR_FLAG = 0x40000000
 CAN_ERR_FLAG = 0x20000000
 CAN_MTU = 16  # struct can_frame
+CANFD_MTU = 72  # struct canfd_frame
 # linux/can/error.h
 CAN_ERR_TX_TIMEOUT = 0x001
 CAN_ERR_LOSTARB = 0x002
@@ -108,6 +116,14 @@ def interface_counters(channel: str) -> dict[str, int]:
     return out
 
 
+def mtu_of(channel: str) -> int | None:
+    """The interface's MTU from sysfs: 16 classic CAN only, 72 CAN FD (None: unknown)."""
+    try:
+        return int((Path("/sys/class/net") / channel / "mtu").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def link_state(channel: str) -> str:
     """'up', 'down' or 'absent', from sysfs (no netlink needed: the unit forbids it)."""
     try:
@@ -146,13 +162,27 @@ def classify_error_frame(can_id: int, data: bytes) -> list[str]:
     return names or ["other_error"]
 
 
-def frames_from_raw(raw: bytes | bytearray, stamps: bytes | bytearray) -> tuple[FrameBatch, list]:
-    """struct can_frame records and their struct timespec stamps -> (data frames, error
-    frames as (can_id, data) pairs). Remote frames are left out; they carry no data.
-    A 29-bit frame keeps CAN_EFF_FLAG in its can_id (the FrameBatch convention)."""
-    rec = np.frombuffer(raw, np.uint8).reshape(-1, CAN_MTU)
+def frames_from_raw(
+    raw: bytes | bytearray,
+    stamps: bytes | bytearray,
+    mtu: int = CAN_MTU,
+    sizes: bytes | bytearray | None = None,
+    channel: str = "",
+) -> tuple[FrameBatch, list]:
+    """struct can_frame (or canfd_frame) records and their struct timespec stamps -> (data
+    frames, error frames as (can_id, data) pairs). Remote frames are left out; they carry
+    no data. A 29-bit frame keeps CAN_EFF_FLAG in its can_id (the FrameBatch convention).
+
+    ``mtu``: the record size in ``raw`` (72 on a CAN FD socket, where ``sizes``, one uint8
+    per record, says which were 72-byte canfd_frames and which 16-byte can_frames: both
+    have the id at byte 0, the length at byte 4 and the data from byte 8)."""
+    rec = np.frombuffer(raw, np.uint8).reshape(-1, mtu)
     ts = np.frombuffer(stamps, np.int64).reshape(-1, 2)
     t = ts[:, 0] + ts[:, 1] * 1e-9
+    if sizes is None:
+        fd = np.full(rec.shape[0], mtu == CANFD_MTU)
+    else:
+        fd = np.frombuffer(sizes, np.uint8) == CANFD_MTU
     ident = rec[:, 0:4].copy().view("<u4").ravel()
     err = (ident & CAN_ERR_FLAG) != 0
     errors = []
@@ -161,15 +191,23 @@ def frames_from_raw(raw: bytes | bytearray, stamps: bytes | bytearray) -> tuple[
             errors.append((int(ident[i]) & CAN_EFF_MASK, bytes(rec[i, 8 : 8 + min(rec[i, 4], 8)])))
     keep = ~err & ((ident & CAN_RTR_FLAG) == 0)
     if not keep.all():
-        rec, t, ident = rec[keep], t[keep], ident[keep]
+        rec, t, ident, fd = rec[keep], t[keep], ident[keep], fd[keep]
     can_id = np.where(
         ident & CAN_EFF_FLAG, ident & (CAN_EFF_FLAG | CAN_EFF_MASK), ident & CAN_SFF_MASK
     )
-    dlc = np.minimum(rec[:, 4], 8).astype(np.uint8)
-    data = rec[:, 8:16].copy()
+    dlc = np.minimum(rec[:, 4], np.where(fd, FD_BYTES, 8)).astype(np.uint8)
+    width = FD_BYTES if (dlc > 8).any() else 8
+    data = rec[:, 8 : 8 + width].copy()
     # The kernel leaves bytes past the dlc as they were; FrameBatch wants them zero.
-    data[np.arange(8)[None, :] >= dlc[:, None]] = 0
-    batch = FrameBatch(t=t.astype(np.float64), can_id=can_id.astype(np.uint32), dlc=dlc, data=data)
+    data[np.arange(width)[None, :] >= dlc[:, None]] = 0
+    batch = FrameBatch(
+        t=t.astype(np.float64),
+        can_id=can_id.astype(np.uint32),
+        dlc=dlc,
+        data=data,
+        channels=(channel,),
+        fd=fd,
+    )
     return batch, errors
 
 
@@ -201,10 +239,17 @@ class CanReader(threading.Thread):
         reopen_s: float = 0.5,
         bitrate: int | None = None,
         raw: bool | None = None,
+        fd: bool = False,
+        label: str | None = None,
     ):
         super().__init__(name=f"can-{channel}", daemon=True)
         self.channel = channel
+        # The channel name its batches carry (the vehicle file's name for this bus, which
+        # may be another interface's: a bench replays can0's frames on vcan0).
+        self.label = channel if label is None else label
         self.interface = interface
+        self.fd = fd  # CAN FD frames wanted (CAN_RAW_FD_FRAMES)
+        self.mtu = CANFD_MTU if fd else CAN_MTU
         # One exact-match kernel filter per id: the kernel drops every other frame before
         # it reaches us, which matters on a shared, busy vehicle bus. ``can_ids`` are
         # FrameBatch ids (29-bit ones with CAN_EFF_FLAG); "extended" makes python-can put
@@ -244,6 +289,8 @@ class CanReader(threading.Thread):
         # SocketCAN filters in the kernel, which lets error frames through every filter.
         # python-can filters other interfaces in software, error frames included, so there
         # the ids are matched here instead (see _receive).
+        if self.fd:
+            kwargs["fd"] = True
         bus = can.Bus(
             interface=self.interface,
             channel=self.channel,
@@ -334,12 +381,13 @@ class CanReader(threading.Thread):
     def _receive_raw(self, sock: socket.socket) -> None:
         # recvmmsg where the C library has it: a batch of frames per system call
         self._mrecv = (
-            MultiRecv(sock.fileno(), self.batch_max, CAN_MTU) if MultiRecv.available() else None
+            MultiRecv(sock.fileno(), self.batch_max, self.mtu) if MultiRecv.available() else None
         )
         poller = select.poll()
         poller.register(sock.fileno(), select.POLLIN | select.POLLERR)
         raw = bytearray()
         stamps = bytearray()
+        self._sizes = bytearray()  # the size of each record in raw (16 or 72)
         n = 0
         deadline = time.monotonic() + self.batch_s
         next_check = time.monotonic() + 1.0
@@ -383,7 +431,7 @@ class CanReader(threading.Thread):
         got = 0
         while got < limit:
             try:
-                frame, anc, _flags, _addr = recvmsg(CAN_MTU, _ANC_BYTES, socket.MSG_DONTWAIT)
+                frame, anc, _flags, _addr = recvmsg(self.mtu, _ANC_BYTES, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 break
             except OSError as e:
@@ -391,7 +439,7 @@ class CanReader(threading.Thread):
                     self._link_down()
                     break
                 raise
-            if len(frame) != CAN_MTU:
+            if len(frame) != CAN_MTU and not (self.fd and len(frame) == CANFD_MTU):
                 self.counts["odd_size_frames"] += 1
                 continue
             stamp = None
@@ -405,8 +453,9 @@ class CanReader(threading.Thread):
             if stamp is None or len(stamp) != _TIMESPEC.size:
                 now = time.time()
                 stamp = _TIMESPEC.pack(int(now), int((now % 1.0) * 1e9))
-            raw += frame
+            raw += frame + bytes(self.mtu - len(frame))
             stamps += stamp
+            self._sizes.append(len(frame))
             got += 1
         if got:
             self._frames_flowing()
@@ -429,7 +478,7 @@ class CanReader(threading.Thread):
                 break
             if ovfl is not None:
                 self._note_overflow(ovfl)
-            ok = lengths == CAN_MTU
+            ok = (lengths == CAN_MTU) | ((lengths == CANFD_MTU) & self.fd)
             if not ok.all():
                 self.counts["odd_size_frames"] += int(n - ok.sum())
             no_stamp = st[:, 0] < 0
@@ -438,6 +487,7 @@ class CanReader(threading.Thread):
                 st[no_stamp] = (int(now), int((now % 1.0) * 1e9))
             raw += mr.data[:n][ok].tobytes()
             stamps += st[ok].tobytes()
+            self._sizes += lengths[ok].astype(np.uint8).tobytes()
             got += int(ok.sum())
             if n < want:
                 break
@@ -456,7 +506,8 @@ class CanReader(threading.Thread):
             self._ovfl_base = total
 
     def _hand_over_raw(self, raw: bytearray, stamps: bytearray) -> None:
-        batch, errors = frames_from_raw(raw, stamps)
+        sizes, self._sizes = self._sizes, bytearray()
+        batch, errors = frames_from_raw(raw, stamps, self.mtu, sizes, self.label)
         for can_id, data in errors:
             for name in classify_error_frame(can_id, data):
                 self.counts[f"error_frame_{name}"] += 1
@@ -466,7 +517,7 @@ class CanReader(threading.Thread):
     # -- the generic python-can loop -------------------------------------------------------
 
     def _receive(self, bus) -> None:
-        t, ids, payloads = [], [], []
+        t, ids, payloads, fds = [], [], [], []
         deadline = time.monotonic() + self.batch_s
         import can
 
@@ -489,14 +540,15 @@ class CanReader(threading.Thread):
                         t.append(msg.timestamp)
                         ids.append(key)
                         payloads.append(msg.data)
+                        fds.append(bool(msg.is_fd))
             now = time.monotonic()
             if t and (now >= deadline or len(t) >= self.batch_max):
-                self._hand_over(FrameBatch.from_lists(t, ids, payloads))
-                t, ids, payloads = [], [], []
+                self._hand_over(FrameBatch.from_lists(t, ids, payloads, self.label, fds))
+                t, ids, payloads, fds = [], [], [], []
             if now >= deadline:
                 deadline = now + self.batch_s
         if t:
-            self._hand_over(FrameBatch.from_lists(t, ids, payloads))
+            self._hand_over(FrameBatch.from_lists(t, ids, payloads, self.label, fds))
 
     def _hand_over(self, batch: FrameBatch) -> None:
         try:
@@ -525,8 +577,10 @@ class CanReader(threading.Thread):
         return {
             "kind": "can",
             "channel": self.channel,
+            "label": self.label,
             "interface": self.interface,
             "link": link_state(self.channel) if self.interface == "socketcan" else "n/a",
+            "fd": self.fd,
             "connected": self.connected.is_set(),
             "counts": counts,
             "interface_losses": self.interface_losses(),

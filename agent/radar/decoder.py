@@ -191,6 +191,19 @@ def _layout_groups(layouts: list) -> tuple[np.ndarray, list[MessageLayout]]:
     return group, uniq
 
 
+def unsaturated(field, values: np.ndarray) -> np.ndarray:
+    """A velocity signal's values, nan where they sit at the end of the signal's range: a
+    saturated reading is a bound, not a measurement (the ESR's lateral rate ends at 8 m/s,
+    less than a side radar sees at 20 mph), and taken as a value it would make a parked car
+    look moving. The other component, if any, is still used."""
+    ends = field.to_physical(np.array([field.raw_min, field.raw_max]))
+    lo, hi = float(ends.min()), float(ends.max())  # what the bits hold
+    if field.minimum is not None and field.maximum is not None and field.maximum > field.minimum:
+        lo, hi = max(lo, field.minimum), min(hi, field.maximum)  # and the DBC allows
+    half = 0.5 * abs(field.scale)
+    return np.where((values <= lo + half) | (values >= hi - half), np.nan, values)
+
+
 def _fit(data: np.ndarray, width: int) -> np.ndarray:
     """Payload rows cut or zero-padded to ``width`` bytes."""
     if data.shape[1] == width:
@@ -720,10 +733,11 @@ class RadarDecoder:
                 ("vy", g.vy, g.y_sign),
                 ("rr", g.range_rate, 1.0),
                 ("tg", g.lat_rate, g.y_sign),
-                ("rcs", g.rcs, 1.0),
             ):
                 if sig is not None:
-                    cols[key][sm] = lay[sig].decode(d) * sign
+                    cols[key][sm] = unsaturated(lay[sig], lay[sig].decode(d)) * sign
+            if g.rcs is not None:
+                cols["rcs"][sm] = lay[g.rcs].decode(d)
             if g.id is not None:
                 oid[sm] = lay[g.id].raw(d)
         prob = np.full(m, np.nan)
@@ -910,9 +924,8 @@ class RadarDecoder:
                 vals[name] = per_k[fr, k]
             az = vals["AZIMUTH"] * p.y_sign
             rng = vals["DISTANCE"]
-            parts.append(
-                (sel[fr], place[fr, k], rng * np.cos(az), rng * np.sin(az), vals["REL_VELOCITY"])
-            )
+            rr = unsaturated(lay["POINT_1_REL_VELOCITY"], vals["REL_VELOCITY"])
+            parts.append((sel[fr], place[fr, k], rng * np.cos(az), rng * np.sin(az), rr))
         if not parts:
             return Detections.empty()
         idx, place, x, y, rr = (np.concatenate(a) for a in zip(*parts, strict=True))
@@ -992,7 +1005,10 @@ class BusDecoders:
                 self.own_skips.skip(R_CHANNEL, where, int(counts[code]))
                 continue
             out.append(self.decoders[i].push(part))
-        return Detections.concat(out)
+        det = Detections.concat(out)
+        if len(out) > 1 and len(det):
+            det = det.take(np.argsort(det.t, kind="stable"))
+        return det
 
     def _note_merged(self, batch: FrameBatch, counts: np.ndarray) -> None:
         for code, name in enumerate(batch.channels):
