@@ -3,11 +3,12 @@ would have delivered them (radar frames and GPS fixes interleaved by receive tim
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.can_frames import FrameBatch
 from agent.errors import SkipCounter
 from agent.gps.fixes import Fixes
 from agent.io.canlog import read_can_log
@@ -56,40 +57,12 @@ def replay_trip(
         keep_results=keep_results,
         seq_start=seq_start,
     )
-    key = fixes_time_key(fixes) if len(fixes) else None
-    if key is not None and np.any(np.diff(key) < 0):
-        order = np.argsort(key, kind="stable")
-        fixes, key = fixes.take(order), key[order]
-    pushed = 0
     messages: list[dict] = []
-
-    def push_fixes_until(t: float) -> None:
-        nonlocal pushed
-        if key is None:
-            return
-        end = int(np.searchsorted(key, t, side="right"))
-        if end > pushed:
-            messages.extend(pipe.push_fixes(fixes.take(slice(pushed, end))))
-            pushed = end
-
-    frames = 0
-    for batch in read_can_log(trip.radar, skips, fast=fast_can):
-        # Within a big batch the frames are pushed in slices of about a second, so that
-        # the pipeline sees the same interleaving as a live bus.
-        edges = np.searchsorted(batch.t, np.arange(batch.t[0], batch.t[-1] + 1.0, 1.0))
-        edges = np.unique(np.concatenate([edges, [len(batch)]]))
-        start = 0
-        for end in edges:
-            if end <= start:
-                continue
-            part = batch.take(slice(start, int(end)))
-            push_fixes_until(float(part.t[-1]) + GPS_LEAD_S)
-            messages.extend(pipe.push_frames(part))
-            start = int(end)
-        frames += len(batch)
-        if progress is not None:
-            progress(frames)
-    push_fixes_until(np.inf)
+    for kind, item in interleave(read_can_log(trip.radar, skips, fast=fast_can), fixes, progress):
+        if kind == "fixes":
+            messages.extend(pipe.push_fixes(item))
+        else:
+            messages.extend(pipe.push_frames(item))
     messages.extend(pipe.close())
     front = pipe.front
     skips.merge(front.stats.skips)
@@ -104,6 +77,54 @@ def replay_trip(
         duration_s=duration,
         pipeline=pipe,
     )
+
+
+def interleave(
+    batches: Iterable[FrameBatch], fixes: Fixes, progress: Callable[[int], None] | None = None
+) -> Iterator[tuple[str, FrameBatch | Fixes]]:
+    """("frames", batch) and ("fixes", fixes) items in the order a live bus and receiver
+    would have delivered them: the fixes up to GPS_LEAD_S ahead of the frames, the frames
+    in slices of about a second (the rest of the fixes at the end). ``progress`` is told
+    the frames read so far after each log batch."""
+    key = fixes_time_key(fixes) if len(fixes) else None
+    if key is not None and np.any(np.diff(key) < 0):
+        order = np.argsort(key, kind="stable")
+        fixes, key = fixes.take(order), key[order]
+    pushed = 0
+
+    def fixes_until(t: float):
+        nonlocal pushed
+        if key is None:
+            return None
+        end = int(np.searchsorted(key, t, side="right"))
+        if end <= pushed:
+            return None
+        part = fixes.take(slice(pushed, end))
+        pushed = end
+        return part
+
+    frames = 0
+    for batch in batches:
+        # Within a big batch the frames are pushed in slices of about a second, so that
+        # the pipeline sees the same interleaving as a live bus.
+        edges = np.searchsorted(batch.t, np.arange(batch.t[0], batch.t[-1] + 1.0, 1.0))
+        edges = np.unique(np.concatenate([edges, [len(batch)]]))
+        start = 0
+        for end in edges:
+            if end <= start:
+                continue
+            part = batch.take(slice(start, int(end)))
+            f = fixes_until(float(part.t[-1]) + GPS_LEAD_S)
+            if f is not None:
+                yield "fixes", f
+            yield "frames", part
+            start = int(end)
+        frames += len(batch)
+        if progress is not None:
+            progress(frames)
+    f = fixes_until(np.inf)
+    if f is not None:
+        yield "fixes", f
 
 
 def fixes_time_key(fixes: Fixes) -> np.ndarray:

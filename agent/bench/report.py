@@ -18,11 +18,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.bench import clustering, latency, memory, replay_speed
+from agent.bench import clustering, latency, memory, radars, replay_speed
 from agent.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy
 from agent.bench.trips import SimSpec, default_work_dir, shipped_trips, simulated_trip
 
-SECTIONS = ("clustering", "replay", "memory", "latency")
+SECTIONS = ("clustering", "replay", "memory", "latency", "radars")
 
 
 @dataclass
@@ -404,6 +404,53 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
     )
 
 
+# -- (e) ------------------------------------------------------------------------------------
+
+
+def section_radars(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
+    scene = "pilot" if cfg.quick else "lot"
+    rep.line()
+    rep.line(
+        f"(e) Other radars: the '{scene}' trip (seed 1) in each radar's format, replayed "
+        "(CPU time of a child on one core, reading the log and the DBC included; the formats "
+        "take turns, best of 3 each)"
+    )
+    rep.line(
+        f"    {'format':<30} {'frames':>9} {'detections':>11}  {'replay':>17}  "
+        f"{'vs object list':>14}  {'stalls':>7}"
+    )
+    # The formats take turns, a child each, and each keeps its best run: a shared machine's
+    # load drifts over a minute, and one format's runs all in a row would carry the drift
+    # into the ratio.
+    trips = radars.trips(scene, cfg.work_dir)
+    best: dict[str, dict] = {}
+    for _ in range(1 if cfg.quick else 3):
+        for label, trip in trips:
+            r = replay_speed.run_ours(trip, settings, repeats=1)
+            if label not in best or r["cpu_s"] < best[label]["cpu_s"]:
+                best[label] = r
+    rows = [(label, best[label]) for label, _ in trips]
+    base = rows[0][1]
+    for label, r in rows:
+        same = sum(1 for k, v in r["stalls"].items() if base["stalls"].get(k) == v)
+        ratio = r["cpu_s"] / base["cpu_s"] if base["cpu_s"] > 0 else None
+        rep.line(
+            f"    {label:<30} {r['frames']:>9,} {r['detections']:>11,}  "
+            f"{_fmt_s(r['cpu_s']) + ' (' + _fmt_s(r['wall_s']) + ')':>17}  "
+            f"{(f'{ratio:.2f}x' if ratio else '-'):>14}  {same:>3}/{len(base['stalls'])}"
+        )
+    rep.line("    ('stalls': stall states equal to the object list's trip)")
+    slots = dict(rows)[radars.SLOTS_FORMAT]
+    ratio = slots["cpu_s"] / base["cpu_s"]
+    rep.target(
+        f"issue 13 item 6: 64 slots a cycle replay within {radars.TARGET_RATIO:g}x the object "
+        "list carrying the same detections",
+        ratio <= radars.TARGET_RATIO and slots["detections"] == base["detections"],
+        f"{ratio:.2f}x ({_fmt_s(slots['cpu_s'])} vs {_fmt_s(base['cpu_s'])}, "
+        f"{slots['detections']} and {base['detections']} detections)",
+    )
+
+
 # -- the run --------------------------------------------------------------------------------
 
 
@@ -442,6 +489,8 @@ def run_bench(cfg: BenchConfig, out: Callable[[str], None] = print) -> int:
                 guarded("memory", section_memory, cfg, settings, rep, short, long, ours_res)
     if "latency" in want:
         guarded("latency", section_latency, cfg, settings, rep)
+    if "radars" in want:
+        guarded("radars", section_radars, cfg, settings, rep)
     rep.line()
     rep.line(f"Summary ({time.monotonic() - t0:.0f} s):")
     for name, ok, detail in rep.verdicts:

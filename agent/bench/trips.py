@@ -29,6 +29,7 @@ class SimSpec:
     back_rows: bool = False
     stalls: int | None = None
     label: str = ""
+    vehicle: str | None = None  # a vehicle file: the trip in its radar's format
 
     def argv(self) -> list[str]:
         a = [self.scene, "--seed", str(self.seed), "--quiet"]
@@ -40,6 +41,8 @@ class SimSpec:
             a += ["--stalls", str(self.stalls)]
         if self.back_rows:
             a.append("--back-rows")
+        if self.vehicle is not None:
+            a += ["--vehicle", self.vehicle]
         return a
 
 
@@ -68,7 +71,8 @@ def _sources_hash() -> str:
 
 def simulated_trip(spec: SimSpec, work_dir: Path) -> Path:
     """The trip directory for ``spec``, simulated now unless the cache has it."""
-    key = hashlib.sha256((repr(spec.argv()) + _sources_hash()).encode()).hexdigest()[:12]
+    extra = Path(spec.vehicle).read_text() if spec.vehicle else ""
+    key = hashlib.sha256((repr(spec.argv()) + _sources_hash() + extra).encode()).hexdigest()[:12]
     name = f"{spec.scene}{('-' + spec.label) if spec.label else ''}-{key}"
     out = Path(work_dir) / name
     if (out / "simulation.json").is_file():

@@ -18,7 +18,9 @@ def add_parser(sub) -> None:
             "baseline pipeline (python-can, cantools per frame, scikit-learn MeanShift and "
             "SVC) on the shipped trips and a simulated 60-minute trip; (c) peak memory of a "
             "10- and a 60-minute trip; (d) the live pipeline's latency from a segment's close "
-            "to its message. Prints PASS/FAIL per target; exit status 0 when all pass, 1 when "
+            "to its message; (e) one trip in each radar format (the Continental object list, "
+            "Toyota, Delphi ESR, Mando CAN FD) replayed side by side. "
+            "Prints PASS/FAIL per target; exit status 0 when all pass, 1 when "
             "one fails, 2 when a measurement could not be made. Simulated trips are kept in the "
             "work directory for the next run."
         ),
@@ -42,7 +44,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--only",
         action="append",
-        choices=("clustering", "replay", "memory", "latency"),
+        choices=("clustering", "replay", "memory", "latency", "radars"),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=run)

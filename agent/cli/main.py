@@ -16,6 +16,7 @@ from agent.errors import InputError
 SUBCOMMANDS = (
     "replay",
     "evaluate",
+    "inspect",
     "simulate",
     "run",
     "record",

@@ -66,6 +66,13 @@ def add_parser(sub) -> None:
         help="UTC start, ISO 8601 or epoch seconds (default 2024-05-14T14:00:00Z)",
     )
     p.add_argument("--vehicle-id", default="sim-probe-01", metavar="ID")
+    p.add_argument(
+        "--vehicle",
+        metavar="FILE",
+        help="another car: a vehicle file's sensors, antenna and radar profile (e.g. "
+        "docs/vehicles/*.toml, its DBC beside it); the radar frames are written in that "
+        "profile's format, the file and its DBC copied into the trip",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no summary on stdout")
     p.set_defaults(func=run)
 
@@ -151,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         vehicle_id=args.vehicle_id,
     )
     t0 = time.perf_counter()
+    if args.vehicle is not None and not Path(args.vehicle).is_file():
+        return _usage(f"--vehicle {args.vehicle}: no such file")
     try:
         res = simulate_to_dir(
             args.scene,
@@ -158,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
             opt,
             bus=BusParams(extended=not args.no_extended),
             gps=GpsParams(outage_s=args.gps_outage),
+            vehicle_file=args.vehicle,
         )
     except OSError as e:
         print(f"parkagent simulate: cannot write {out}: {e.strerror or e}", file=sys.stderr)

@@ -311,6 +311,12 @@ for _c in b"ABCDEF":
     _HEX[_c] = _c - 55
 _DIGIT = np.full(256, -1, np.int8)
 _DIGIT[48:58] = np.arange(10)
+# The value of two hex digits read as one little-endian 16-bit number (-1: not hex digits).
+_HEX_PAIR = np.where(
+    (_HEX[np.arange(65536) & 0xFF] >= 0) & (_HEX[np.arange(65536) >> 8] >= 0),
+    _HEX[np.arange(65536) & 0xFF].astype(np.int16) * 16 + _HEX[np.arange(65536) >> 8],
+    -1,
+).astype(np.int16)
 _WIDTH = 64  # longest classic line we parse with numpy; longer ones take the slow route
 
 
@@ -532,12 +538,14 @@ def _parse_layout(lay: dict, M: np.ndarray):
         id_val = (id_val & CAN_EFF_MASK) | CAN_EFF_FLAG
     else:
         ok &= id_val <= CAN_SFF_MASK  # no 11-bit frame: the general parser counts it
-    hd = _HEX[M[:, lay["data_cols"]]].astype(np.int16)
-    ok &= (hd >= 0).all(axis=1)
-    nb = hd.shape[1] // 2
+    nb = lay["data_cols"].size // 2
     data = np.zeros((M.shape[0], 8 if nb <= 8 else FD_BYTES), np.uint8)
     if nb:
-        data[:, :nb] = ((hd[:, 0::2] * 16 + hd[:, 1::2]) & 0xFF).astype(np.uint8)
+        # Two hex digits at a time: the pair's bytes as one 16-bit number, looked up.
+        pairs = np.ascontiguousarray(M[:, lay["data_cols"]]).view("<u2")
+        v = _HEX_PAIR[pairs]
+        ok &= (v >= 0).all(axis=1)
+        data[:, :nb] = v.astype(np.uint8)
     # The same expression as the general parser: one correctly rounded division.
     t = mantissa.astype(np.float64) / (10.0 ** lay["frac"])
     return ok, t, id_val, data, iface
@@ -561,7 +569,14 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
         if cnt < _MIN_FAST_GROUP or L < 8:
             continue
         rows = np.flatnonzero(lens == L)
-        M = arr[starts[rows][:, None] + np.arange(L)]
+        r0 = int(rows[0])
+        if int(rows[-1]) - r0 + 1 == rows.size:
+            # One run of consecutive lines of one length (a radar that sends every slot
+            # in frames of one size): the bytes already are the matrix, no gather.
+            M = arr[starts[r0] : starts[r0] + rows.size * (L + 1)].reshape(rows.size, L + 1)
+            M = M[:, :L]
+        else:
+            M = arr[starts[rows][:, None] + np.arange(L)]
         left = np.ones(rows.size, bool)
         for _ in range(4):  # a few layouts per length (3- and 8-digit ids, classic and FD)
             cand = np.flatnonzero(left)
@@ -571,7 +586,7 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
             if lay is None:
                 left[cand[0]] = False  # not the plain form: the general parser's
                 continue
-            ok, t, iv, data, iface = _parse_layout(lay, M[cand])
+            ok, t, iv, data, iface = _parse_layout(lay, M if cand.size == len(M) else M[cand])
             hit = cand[ok]
             out.put(
                 rows[hit], t[ok], iv[ok], len(lay["data_cols"]) // 2, data[ok], lay["fd"],

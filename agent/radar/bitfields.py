@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -68,7 +69,7 @@ class BitField:
             maximum=None if sig.maximum is None else float(sig.maximum),
         )
 
-    @property
+    @cached_property
     def byte_offset(self) -> int:
         """The payload byte where the signal's 8-byte word starts: 0 when the signal lies
         within the first 8 bytes (every classic signal), else its first byte."""
@@ -80,7 +81,7 @@ class BitField:
             in_first = self.start + self.length <= 64
         return 0 if in_first else self.start // 8
 
-    @property
+    @cached_property
     def lsb(self) -> int:
         """Bit index of the signal's LSB in its 64-bit word (big- or little-endian read of
         the 8 bytes from ``byte_offset``)."""
@@ -89,7 +90,7 @@ class BitField:
             return (7 - byte) * 8 + self.start % 8 - self.length + 1
         return byte * 8 + self.start % 8
 
-    @property
+    @cached_property
     def n_bytes(self) -> int:
         """The payload length a frame needs to carry this signal completely."""
         if self.big_endian:
@@ -97,7 +98,7 @@ class BitField:
             return self.byte_offset + 8 - self.lsb // 8
         return (self.start + self.length - 1) // 8 + 1
 
-    @property
+    @cached_property
     def mask(self) -> np.uint64:
         return _U64_ALL if self.length == 64 else np.uint64((1 << self.length) - 1)
 

@@ -56,6 +56,7 @@ is an unknown id, not an Obj_0_Status); an extended DBC message matches only 29-
 from __future__ import annotations
 
 import binascii
+import functools
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -78,6 +79,7 @@ from agent.radar.profile import (
     POINTS_PER_FRAME,
     RadarProfile,
     RadarSetup,
+    merge_buses,
     prob_exist_from_class,
 )
 
@@ -136,7 +138,7 @@ class _Rows:
         return int(self.pos.shape[0])
 
     def take(self, idx) -> _Rows:
-        return _Rows(**{f.name: getattr(self, f.name)[idx] for f in fields(_Rows)})
+        return _Rows(*(getattr(self, name)[idx] for name in _ROW_FIELDS))
 
     @staticmethod
     def concat(parts: list[_Rows]) -> _Rows:
@@ -145,9 +147,10 @@ class _Rows:
             return _Rows.empty()
         if len(parts) == 1:
             return parts[0]
-        return _Rows(
-            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(_Rows)}
-        )
+        return _Rows(*(np.concatenate([getattr(p, name) for p in parts]) for name in _ROW_FIELDS))
+
+
+_ROW_FIELDS = tuple(f.name for f in fields(_Rows))
 
 
 @dataclass(slots=True)  # one per measurement cycle: ~100 a second
@@ -196,12 +199,20 @@ def unsaturated(field, values: np.ndarray) -> np.ndarray:
     saturated reading is a bound, not a measurement (the ESR's lateral rate ends at 8 m/s,
     less than a side radar sees at 20 mph), and taken as a value it would make a parked car
     look moving. The other component, if any, is still used."""
+    lo, hi = _bounds(field)
+    return np.where((values <= lo) | (values >= hi), np.nan, values)
+
+
+@functools.lru_cache(maxsize=256)
+def _bounds(field) -> tuple[float, float]:
+    """The values at which a signal is saturated: within half a step of the ends of what
+    its bits hold and its DBC range allows."""
     ends = field.to_physical(np.array([field.raw_min, field.raw_max]))
-    lo, hi = float(ends.min()), float(ends.max())  # what the bits hold
+    lo, hi = float(ends.min()), float(ends.max())
     if field.minimum is not None and field.maximum is not None and field.maximum > field.minimum:
-        lo, hi = max(lo, field.minimum), min(hi, field.maximum)  # and the DBC allows
+        lo, hi = max(lo, field.minimum), min(hi, field.maximum)
     half = 0.5 * abs(field.scale)
-    return np.where((values <= lo + half) | (values >= hi - half), np.nan, values)
+    return lo + half, hi - half
 
 
 def _fit(data: np.ndarray, width: int) -> np.ndarray:
@@ -242,43 +253,62 @@ class RadarDecoder:
 
     def _build_lookup(self) -> None:
         p = self.profile
+        # Several buses (a merged profile, see agent.radar.profile.merge_buses): the same id
+        # on two buses is two messages; every id is keyed by (bus, id).
+        self._bus_of = dict(p.bus_of_sensor)
+        self._multi = len(set(self._bus_of.values())) > 1
+        self._fbus = np.zeros(0, np.int64)  # the bus of each frame of the current push
         rows = []  # (can_id, kind, sensor, slot, min_dlc, configured)
         if self._conti:
             for s, per in p.conti.items():
                 for kind, (cid, lay) in per.items():
-                    rows.append((cid, kind, s, 0, lay.min_dlc, 1))
+                    rows.append((cid, kind, s, 0, lay.min_dlc, 1, self._bus_of.get(s, 0)))
             # Other sensors' object lists: recognised, so that they are counted by name.
-            configured = {cid for cid, *_ in rows}
-            for s in range(8):
-                for _name, base, _names in CONTI_MESSAGES.values():
-                    cid = base + 0x10 * s
-                    if cid not in configured:
-                        rows.append((cid, KIND_STATUS, s, 0, 0, 0))
+            configured = {
+                self._key(s, cid) for s, per in p.conti.items() for cid, _ in per.values()
+            }
+            for bus in sorted(set(self._bus_of.values()) | {0}):
+                for s in range(8):
+                    for _name, base, _names in CONTI_MESSAGES.values():
+                        if (bus << 32 | (base + 0x10 * s)) not in configured:
+                            rows.append((base + 0x10 * s, KIND_STATUS, s, 0, 0, 0, bus))
         elif self._points:
             for i, g in enumerate(p.points):
-                rows.append((g.meta_id, KIND_STATUS, g.sensor, i, g.meta_layout.min_dlc, 1))
-                rows.append((g.points_id, KIND_GENERAL, g.sensor, i, g.points_layout.min_dlc, 1))
-                rows.append((g.crc_id, KIND_CHECKSUM, g.sensor, i, g.crc_layout.min_dlc, 1))
+                b = self._bus_of.get(g.sensor, 0)
+                rows.append((g.meta_id, KIND_STATUS, g.sensor, i, g.meta_layout.min_dlc, 1, b))
+                rows.append((g.points_id, KIND_GENERAL, g.sensor, i, g.points_layout.min_dlc, 1, b))
+                rows.append((g.crc_id, KIND_CHECKSUM, g.sensor, i, g.crc_layout.min_dlc, 1, b))
         else:
             for i, m in enumerate(p.objects):
-                rows.append((m.can_id, KIND_GENERAL, m.sensor, i, m.layout.min_dlc, 1))
+                b = self._bus_of.get(m.sensor, 0)
+                rows.append((m.can_id, KIND_GENERAL, m.sensor, i, m.layout.min_dlc, 1, b))
                 if m.quality_id is not None:
                     lay = m.quality_layout
-                    rows.append((m.quality_id, KIND_QUALITY, m.sensor, i, lay.min_dlc, 1))
-        rows.sort()
-        a = np.array(rows, np.int64).reshape(-1, 6)
-        self._ids = a[:, 0].astype(np.uint32)
+                    rows.append((m.quality_id, KIND_QUALITY, m.sensor, i, lay.min_dlc, 1, b))
+        rows = sorted((r[6] << 32 | r[0], *r[1:6]) for r in rows)
+        a = np.array(rows, np.uint64).reshape(-1, 6)
+        self._ids = a[:, 0]
         self._kind = a[:, 1].astype(np.int8)
         self._sensor = a[:, 2].astype(np.int16)
         self._slot = a[:, 3].astype(np.int32)
         self._min_dlc = a[:, 4].astype(np.uint8)
         self._configured = a[:, 5].astype(bool)
-        self._known = np.array(sorted(p.known_ids()), np.uint32)
+        known = p.bus_known or (frozenset(p.known_ids()),)
+        self._known = np.array(
+            sorted(b << 32 | cid for b, ids in enumerate(known) for cid in ids), np.uint64
+        )
         self._generic_valid = p.generic.valid if p.kind == GENERIC else None
         if p.kind == GENERIC:
             # Object slots whose messages have the same signals at the same bits (TRACK_A_0
             # .. TRACK_A_15: only the id differs) are decoded together, one pass a group.
             self._slot_group, self._group_layouts = _layout_groups([m.layout for m in p.objects])
+            g = p.generic
+            self._decode_names = [
+                n
+                for n in (g.x, g.y, g.range, g.azimuth, g.vx, g.vy, g.range_rate, g.lat_rate,
+                          g.rcs, g.id)
+                if n is not None
+            ]  # fmt: skip
             self._quality_group, self._quality_layouts = _layout_groups(
                 [m.quality_layout for m in p.objects]
             )
@@ -305,6 +335,17 @@ class RadarDecoder:
                         groups.append(([s], lay))
                 self._groups[kind] = [(np.array(m, np.int16), lay) for m, lay in groups]
 
+    def _key(self, sensor: int, can_id: int) -> int:
+        return self._bus_of.get(sensor, 0) << 32 | can_id
+
+    def _same_bus(self, sensor: int) -> np.ndarray | None:
+        """The frames of the current push on the sensor's bus (None: one bus, all of them).
+        Only they tell about the sensor's cycles: another bus's frames may come out of order
+        (each bus has its own reader)."""
+        if not self._multi:
+            return None
+        return self._fbus == self._bus_of.get(sensor, 0)
+
     def _by_layout(self, kind: int, sensors: np.ndarray):
         """(row mask, layout) per group of sensors sharing the layout of ``kind``, for rows
         of that kind from the given sensors; groups without rows are left out."""
@@ -327,7 +368,8 @@ class RadarDecoder:
 
     # --- public API -----------------------------------------------------------------------
 
-    def push(self, batch: FrameBatch) -> Detections:
+    def push(self, batch: FrameBatch, bus: np.ndarray | None = None) -> Detections:
+        """``bus``: the index of each frame's bus in a merged profile (BusDecoders)."""
         n = len(batch)
         if n == 0:
             return Detections.empty()
@@ -335,12 +377,14 @@ class RadarDecoder:
         self._nframes += n
         t = np.asarray(batch.t, np.float64)
         can_id = np.asarray(batch.can_id, np.uint32)
+        self._fbus = np.zeros(n, np.int64) if bus is None else np.asarray(bus, np.int64)
+        key = (self._fbus.astype(np.uint64) << np.uint64(32)) | can_id.astype(np.uint64)
 
-        hit, li = self._lookup(self._ids, can_id)
+        hit, li = self._lookup(self._ids, key)
         configured = hit & self._configured[li]
         other = ~hit
         if other.any():
-            known, _ = self._lookup(self._known, can_id[other])
+            known, _ = self._lookup(self._known, key[other])
             unknown_idx = np.flatnonzero(other)[~known]
             if unknown_idx.size:
                 i0 = unknown_idx[0]
@@ -408,6 +452,7 @@ class RadarDecoder:
     def flush(self) -> Detections:
         """Closes every open cycle (end of input) and returns its detections."""
         closed: list[_Cycle] = []
+        self._fbus = np.zeros(0, np.int64)
         if self._pending:
             none = np.empty(0, np.int64)
             closed, rows = self._assign_conti(_Rows.concat(self._pending), none, np.empty(0))
@@ -477,7 +522,9 @@ class RadarDecoder:
             ci = np.searchsorted(st_pos, rows.pos[sel], side="right") - 1 + carried
             seg = np.searchsorted(st_pos, pos, side="right") - 1 + carried
             t_c = np.array([c.t for c in cycles])
-            expiry = self._first_expiry(seg, t_c, timeout, pos, t, seg >= 0)
+            same = self._same_bus(s)
+            valid = seg >= 0 if same is None else (seg >= 0) & same
+            expiry = self._first_expiry(seg, t_c, timeout, pos, t, valid)
             ci_ok = np.maximum(ci, 0)
             orphan = ci < 0
             late = ~orphan & ~is_status & (expiry[ci_ok] <= rows.pos[sel])
@@ -528,19 +575,37 @@ class RadarDecoder:
         sensors = set(np.unique(rows.sensor).tolist()) | set(self._open)
         if t_idx.size:
             sensors |= set(np.unique(t_sensor).tolist())
+        by_bus: dict[int, np.ndarray] = {}
         for s in sorted(sensors):
             sel = np.flatnonzero(rows.sensor == s)
             op = self._open.pop(s, None)
+            # Only the frames of the sensor's own bus time its cycles (_same_bus): with
+            # several buses, the work is done on those alone.
+            if self._multi:
+                b = self._bus_of.get(s, 0)
+                if b not in by_bus:
+                    by_bus[b] = np.flatnonzero(self._fbus == b)
+                sub = by_bus[b]
+                pos_s, t_s = pos[sub], t[sub]
+                r_loc = np.searchsorted(sub, row_idx[sel])
+                t_loc = np.searchsorted(sub, t_idx[t_sensor == s]) if t_idx.size else t_idx
+            else:
+                pos_s, t_s = pos, t
+                r_loc = row_idx[sel]
+                t_loc = t_idx[t_sensor == s] if t_idx.size else t_idx
+            if not len(pos_s):  # nothing on its bus in this push: its cycle stays open
+                if op is not None:
+                    self._open[s] = op
+                continue
             # Time of the sensor's latest object frame before each frame of the batch.
-            mine = np.zeros(len(pos), bool)
-            mine[row_idx[sel]] = True
-            if t_idx.size:
-                mine[t_idx[t_sensor == s]] = True
-            idx = np.where(mine, np.arange(len(pos)), -1)
+            mine = np.zeros(len(pos_s), bool)
+            mine[r_loc] = True
+            mine[t_loc] = True
+            idx = np.where(mine, np.arange(len(pos_s)), -1)
             prev_idx = np.concatenate([[-1], np.maximum.accumulate(idx)[:-1]])
             has_prev = (prev_idx >= 0) | (op is not None)
-            prev_t = np.where(prev_idx >= 0, t[np.maximum(prev_idx, 0)], op.t_ref if op else 0.0)
-            viol = has_prev & (np.abs(t - prev_t) > gap)
+            prev_t = np.where(prev_idx >= 0, t_s[np.maximum(prev_idx, 0)], op.t_ref if op else 0.0)
+            viol = has_prev & (np.abs(t_s - prev_t) > gap)
             nviol = np.cumsum(viol)
             # An object frame opens a new cycle if there is no open one or a frame since the
             # sensor's previous one broke the gap (nviol grew).
@@ -549,22 +614,25 @@ class RadarDecoder:
             new_all = mine & ((~has_prev) | (nviol > prev_n))
             cycles = [op] if op else []
             for i in np.flatnonzero(new_all).tolist():
-                ti = float(t[i])
-                cycles.append(_Cycle(int(pos[i]), int(s), ti, -1, -1, ti, gap))
+                ti = float(t_s[i])
+                cycles.append(_Cycle(int(pos_s[i]), int(s), ti, -1, -1, ti, gap))
             # The cycle of each of the sensor's frames of the batch.
             cyc = np.cumsum(new_all) - 1 + (1 if op else 0)
             keys = np.array([c.key for c in cycles], np.int64)
-            rows.key[sel] = keys[cyc[row_idx[sel]]]
+            rows.key[sel] = keys[cyc[r_loc]]
             # Each cycle's last frame; it closes at the first gap-breaking frame after it.
             last_pos = np.full(len(cycles), -1, np.int64)  # -1: before this batch
             m_idx = np.flatnonzero(mine)
-            np.maximum.at(last_pos, cyc[m_idx], pos[m_idx])
+            if m_idx.size:  # cycles grow with the frame index: each one's last frame
+                cm = cyc[m_idx]
+                ends = np.flatnonzero(np.diff(cm, append=cm[-1] + 1))
+                last_pos[cm[ends]] = pos_s[m_idx[ends]]
             last_t = np.full(len(cycles), np.nan)
             if op:
                 last_t[0] = op.t_ref
             has = last_pos >= 0
             last_t[has] = t[last_pos[has] - pos[0]]
-            vpos = pos[viol]
+            vpos = pos_s[viol]
             j = np.searchsorted(vpos, np.maximum(last_pos, pos[0] - 1), side="right")
             close = np.full(len(cycles), _NONE, np.int64)
             ok = j < len(vpos)
@@ -719,12 +787,11 @@ class RadarDecoder:
         for gi in np.unique(grp).tolist():
             sm = np.flatnonzero(grp == gi)
             lay = self._group_layouts[gi]
-            d = rows.data[sm]
+            v = lay.decode(rows.data[sm], self._decode_names)  # one word per byte window
             if g.x is not None:
-                xv, yv = lay[g.x].decode(d), lay[g.y].decode(d) * g.y_sign
+                xv, yv = v[g.x], v[g.y] * g.y_sign
             else:
-                r_m = lay[g.range].decode(d)
-                az = lay[g.azimuth].decode(d)
+                r_m, az = v[g.range], v[g.azimuth]
                 az = (az if g.azimuth_rad else np.radians(az)) * g.y_sign
                 xv, yv = r_m * np.cos(az), r_m * np.sin(az)
             cols["x"][sm], cols["y"][sm] = xv, yv
@@ -735,11 +802,11 @@ class RadarDecoder:
                 ("tg", g.lat_rate, g.y_sign),
             ):
                 if sig is not None:
-                    cols[key][sm] = unsaturated(lay[sig], lay[sig].decode(d)) * sign
+                    cols[key][sm] = unsaturated(lay[sig], v[sig]) * sign
             if g.rcs is not None:
-                cols["rcs"][sm] = lay[g.rcs].decode(d)
+                cols["rcs"][sm] = v[g.rcs]
             if g.id is not None:
-                oid[sm] = lay[g.id].raw(d)
+                oid[sm] = np.rint((v[g.id] - lay[g.id].offset) / lay[g.id].scale)
         prob = np.full(m, np.nan)
         if len(qrows):
             prob = self._join_quality(rows, rc, qrows, qrc)
@@ -821,7 +888,9 @@ class RadarDecoder:
             ci = np.searchsorted(new_pos, rows.pos[sel], side="right") - 1 + carried
             seg = np.searchsorted(new_pos, pos, side="right") - 1 + carried
             t_c = np.array([c.t for c in cycles])
-            expiry = self._first_expiry(seg, t_c, timeout, pos, t, seg >= 0)
+            same = self._same_bus(s)
+            valid = seg >= 0 if same is None else (seg >= 0) & same
+            expiry = self._first_expiry(seg, t_c, timeout, pos, t, valid)
             orphan = ci < 0
             ci_ok = np.maximum(ci, 0)
             late = ~orphan & ~is_meta & (expiry[ci_ok] <= rows.pos[sel])
@@ -950,65 +1019,55 @@ class RadarDecoder:
 
 
 class BusDecoders:
-    """The vehicle's radars on their buses: one RadarDecoder per channel that the sensors
-    name, each fed the frames of its channel (so the same ids on two buses are two sensors).
-    With one bus that names no channel it is the one decoder, whatever the frames' channels
-    (and frames of a second channel are counted: buses merging is a misconfiguration)."""
+    """The vehicle's radars on their buses: one decoder for all of them (a merged profile,
+    agent.radar.profile.merge_buses), told each frame's bus from its channel, so that the
+    same ids on two buses are two sensors, and each sensor's cycles are timed by the frames
+    of its own bus only (each bus has its own reader: their frames need not interleave in
+    time order). With one bus that names no channel, every frame is on it, whatever its
+    channel (and frames of a second channel are counted: buses merging is a
+    misconfiguration)."""
 
     def __init__(self, setup: RadarSetup, record_cycles: bool = False):
         self.setup = setup
-        self.decoders = [RadarDecoder(b, record_cycles) for b in setup.buses]
-        self._by_name = {b.channel: i for i, b in enumerate(setup.buses)}
+        self.decoder = RadarDecoder(merge_buses(setup), record_cycles)
+        self._index = {b.channel: i for i, b in enumerate(setup.buses)}
         self._any = len(setup.buses) == 1 and setup.buses[0].channel is None
         self.own_skips = SkipCounter()
         self._first_channel: str | None = None
-        self.frames_by_channel: dict[str, int] = {}
 
     @property
     def skips(self) -> SkipCounter:
         out = SkipCounter()
         out.merge(self.own_skips)
-        for d in self.decoders:
-            out.merge(d.skips)
+        out.merge(self.decoder.skips)
         return out
 
     @property
     def cycles(self) -> int:
-        return sum(d.cycles for d in self.decoders)
+        return self.decoder.cycles
 
     @property
     def cycle_records(self) -> list[np.ndarray]:
-        return [r for d in self.decoders for r in d.cycle_records]
+        return self.decoder.cycle_records
 
     def push(self, batch: FrameBatch) -> Detections:
         if not len(batch):
             return Detections.empty()
         counts = np.bincount(batch.channel, minlength=len(batch.channels))
-        for name, n in zip(batch.channels, counts.tolist(), strict=True):
-            if n:
-                self.frames_by_channel[name] = self.frames_by_channel.get(name, 0) + n
         if self._any:
             self._note_merged(batch, counts)
-            return self.decoders[0].push(batch)
-        out = []
-        # The frames of each channel, in their order: one stable sort, then slices.
-        single = int(np.count_nonzero(counts)) == 1
-        by_ch = batch if single else batch.take(np.argsort(batch.channel, kind="stable"))
-        ends = np.cumsum(counts)
-        for code, name in enumerate(batch.channels):
-            if not counts[code]:
-                continue
-            part = by_ch.take(slice(int(ends[code] - counts[code]), int(ends[code])))
-            i = self._by_name.get(name)
-            if i is None:
-                where = f"t={part.t[0]:.6f} channel '{name or '(unnamed)'}'"
-                self.own_skips.skip(R_CHANNEL, where, int(counts[code]))
-                continue
-            out.append(self.decoders[i].push(part))
-        det = Detections.concat(out)
-        if len(out) > 1 and len(det):
-            det = det.take(np.argsort(det.t, kind="stable"))
-        return det
+            return self.decoder.push(batch)
+        table = np.array([self._index.get(name, -1) for name in batch.channels], np.int64)
+        bus = table[batch.channel]
+        if (table < 0).any():
+            for code, name in enumerate(batch.channels):
+                if counts[code] and table[code] < 0:
+                    j = int(np.flatnonzero(batch.channel == code)[0])
+                    where = f"t={batch.t[j]:.6f} channel '{name or '(unnamed)'}'"
+                    self.own_skips.skip(R_CHANNEL, where, int(counts[code]))
+            keep = bus >= 0
+            batch, bus = batch.take(keep), bus[keep]
+        return self.decoder.push(batch, bus)
 
     def _note_merged(self, batch: FrameBatch, counts: np.ndarray) -> None:
         for code, name in enumerate(batch.channels):
@@ -1022,4 +1081,4 @@ class BusDecoders:
                 self.own_skips.skip(R_MERGED, where, int(counts[code]))
 
     def flush(self) -> Detections:
-        return Detections.concat([d.flush() for d in self.decoders])
+        return self.decoder.flush()

@@ -118,6 +118,12 @@ def ground_speed(
     return speed, _kinds(have, n_have)
 
 
+def velocity_kind(vx, vy, range_rate, tangential) -> np.ndarray:
+    """The VEL_* kind of each detection from which of its components are measured."""
+    have = np.stack([np.isfinite(np.asarray(v, float)) for v in (vx, vy, range_rate, tangential)])
+    return _kinds(have, have.sum(axis=0))
+
+
 def _kinds(have: np.ndarray, n_have: np.ndarray) -> np.ndarray:
     first_two = np.cumsum(have, axis=0) <= 2
     vx, vy, rr, tg = (h & f for h, f in zip(have, first_two, strict=True))

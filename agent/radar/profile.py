@@ -248,6 +248,9 @@ class RadarProfile:
     # --- points ---
     points: tuple[PointGroup, ...] = ()
     y_sign: float = 1.0
+    # --- several buses merged into one (merge_buses): each sensor's bus, each bus's ids ---
+    bus_of_sensor: dict[int, int] = field(default_factory=dict)
+    bus_known: tuple[frozenset[int], ...] = ()
 
     def can_ids(self) -> list[int]:
         """Every CAN id the decoder uses (for kernel can_filters), sorted; FrameBatch ids:
@@ -445,9 +448,11 @@ class GenericSignals:
         return next(v for v in range(1 << 16) if v not in good)
 
     def is_valid(self, raw: np.ndarray) -> np.ndarray:
-        if self.valid_values is not None:
-            return np.isin(raw, self.valid_values)
-        return ~np.isin(raw, self.invalid_values)
+        values = self.valid_values if self.valid_values is not None else self.invalid_values
+        hit = raw == values[0]  # a value or two: comparisons, not np.isin's sort
+        for v in values[1:]:
+            hit |= raw == v
+        return hit if self.valid_values is not None else ~hit
 
 
 # The Mando points message: five points a frame, these signals each.
@@ -511,12 +516,19 @@ class _Ctx:
 
     source: str | None
     channel: str | None = None
-    dbs: dict = field(default_factory=dict)  # DBCs loaded, by path
+    dbs: dict = field(default_factory=dict)  # DBCs loaded (by path) and their layouts
 
     def load_dbc(self, path: Path) -> cantools.database.can.Database:
         if path not in self.dbs:
             self.dbs[path] = load_dbc(path)
         return self.dbs[path]
+
+    def layout(self, msg) -> MessageLayout:
+        """The message's layout, made once for all the buses that share the DBC."""
+        key = (id(msg), msg.name)
+        if key not in self.dbs:
+            self.dbs[key] = MessageLayout.from_message(msg)
+        return self.dbs[key]
 
     def bad(self, message: str) -> InputError:
         on = f" (channel {self.channel})" if self.channel else ""
@@ -561,6 +573,28 @@ class RadarSetup:
     @property
     def needs_fd(self) -> bool:
         return any(b.needs_fd for b in self.buses)
+
+
+def merge_buses(setup: RadarSetup) -> RadarProfile:
+    """The buses' profiles as one, for one decoder that is told each frame's bus (its index
+    in ``setup.buses``): the same id on two buses is two messages. The buses share their
+    profile's kind and options; their sensors are distinct."""
+    buses = setup.buses
+    if len(buses) == 1:
+        return buses[0]
+    conti: dict[int, dict[int, tuple[int, MessageLayout]]] = {}
+    for b in buses:
+        conti.update(b.conti)
+    return replace(
+        buses[0],
+        sensor_ids=tuple(sorted(s for b in buses for s in b.sensor_ids)),
+        channel=None,
+        conti=conti,
+        objects=tuple(m for b in buses for m in b.objects),
+        points=tuple(g for b in buses for g in b.points),
+        bus_of_sensor={s: i for i, b in enumerate(buses) for s in b.sensor_ids},
+        bus_known=tuple(frozenset(b.known_ids()) for b in buses),
+    )
 
 
 def load_radars(cfg: RadarProfileConfig, sensors: Sequence[SensorMount]) -> RadarSetup:
@@ -841,7 +875,7 @@ def _load_generic(
     ]
     layouts = []
     for m in msgs:
-        lay = MessageLayout.from_message(m)
+        lay = ctx.layout(m)
         missing = [s for s in needed if s not in lay]
         if missing:
             raise InputError(dbc_path, f"{m.name} lacks signal(s) {', '.join(missing)}")
@@ -849,7 +883,7 @@ def _load_generic(
     qlayouts: list[MessageLayout | None] = [None] * len(msgs)
     if qmsgs is not None:
         for i, m in enumerate(qmsgs):
-            lay = MessageLayout.from_message(m)
+            lay = ctx.layout(m)
             if prob not in lay:
                 raise InputError(dbc_path, f"{m.name} lacks signal {prob}")
             qlayouts[i] = lay

@@ -1,0 +1,113 @@
+"""`parkagent inspect LOG [--vehicle FILE]`: what a CAN log holds (agent.log_inspection)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from agent.errors import InputError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "inspect",
+        help="what a CAN log holds, per channel and radar sensor (the first thing to run "
+        "on a new car)",
+        description=(
+            "Reads a CAN log (candump -L, .asc, .blf, .trc, or a trip directory) and prints, "
+            "per channel: frames, CAN FD frames, rate, the ids the radar profile reads, the "
+            "other ids of its DBC and the unknown ones; with a vehicle file, per sensor: "
+            "cycles assembled and their rate, detections per cycle, the ranges of distance, "
+            "azimuth and relative speed, what its velocity is made of, what the decoder "
+            "skipped and why (CRC failures among it); with a GPS log as well, the share of "
+            "points the moving-object filter removes and why. A trip directory gives its "
+            "own vehicle.toml and gps.nmea."
+        ),
+    )
+    p.add_argument("log", metavar="LOG", help="a CAN log, or a trip directory")
+    p.add_argument("--vehicle", metavar="FILE", help="the vehicle file (radar profile, sensors)")
+    p.add_argument("--gps", metavar="FILE", help="the trip's NMEA log (for ground speeds)")
+    p.add_argument(
+        "--dump",
+        action="store_true",
+        help="print the decoded detections as JSON Lines on stdout instead (the report goes "
+        "to stderr)",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agent.detect.params import DetectParams
+    from agent.errors import SkipCounter
+    from agent.io.canlog import read_can_log
+    from agent.log_inspection import LogInspector, detection_records, format_report
+
+    log = Path(args.log)
+    folder = log if log.is_dir() else log.parent
+    if log.is_dir():
+        log = folder / "radar.log"
+    vehicle_file = Path(args.vehicle) if args.vehicle else folder / "vehicle.toml"
+    gps_file = Path(args.gps) if args.gps else folder / "gps.nmea"
+    if args.vehicle is None and not vehicle_file.is_file():
+        vehicle_file = None
+    if args.gps is None and not gps_file.is_file():
+        gps_file = None
+    if args.gps and vehicle_file is None:
+        raise InputError(args.gps, "ground speeds need the vehicle file too (--vehicle)")
+
+    setup = front = vehicle = None
+    if vehicle_file is not None:
+        from agent.radar.profile import load_radars
+        from agent.vehicle import load_vehicle
+
+        vehicle = load_vehicle(vehicle_file)
+        setup = load_radars(vehicle.radar, vehicle.sensors)
+    inspector = LogInspector(setup, DetectParams().max_ground_speed_mps)
+    skips = SkipCounter()
+    batches = read_can_log(log, skips, fast=True)
+    fixes = None
+    if gps_file is not None and vehicle is not None:
+        from agent.io.nmealog import read_nmea_log
+        from agent.pipeline import FrontEnd
+
+        fixes = read_nmea_log(gps_file, skips)
+        front = FrontEnd(vehicle)
+    channel_of = {s.id: s.channel for s in vehicle.sensors} if vehicle is not None else {}
+    out = sys.stdout
+
+    def dump(det) -> None:
+        if args.dump and len(det):
+            out.write("".join(json.dumps(r) + "\n" for r in detection_records(det, channel_of)))
+
+    if front is not None:
+        from agent.replay import interleave
+
+        for kind, item in interleave(batches, fixes):
+            if kind == "fixes":
+                segments = front.push_fixes(item)
+            else:
+                dump(inspector.push(item))
+                segments = front.push_frames(item)
+            for seg in segments:
+                inspector.add_points(seg.points)
+        for seg in front.close():
+            inspector.add_points(seg.points)
+    else:
+        for batch in batches:
+            dump(inspector.push(batch))
+    dump(inspector.flush())
+    report = inspector.report()
+    report["log"] = str(log)
+    report["read_skipped"] = skips.as_dict()
+    where = sys.stderr if args.dump else sys.stdout
+    if args.json:
+        print(json.dumps(report, indent=1), file=where)
+    else:
+        title = f"{log}" + (f" with {vehicle_file}" if vehicle_file else " (no vehicle file)")
+        print(format_report(report, title), file=where)
+        if skips.total():
+            print(f"reading: {skips.summary()}", file=where)
+    return 0
