@@ -202,7 +202,7 @@ class LogInspector:
                 },
             }
         cycles = self._cycles()
-        for s in sorted(set(self.sensors) | set(cycles)):
+        for s in sorted(set(self.sensors) | set(cycles) | set(bus_of)):  # all, even silent
             st = self.sensors.get(s, _Sensor())
             n_cyc, span = cycles.get(s, (0, 0.0))
             b = bus_of.get(s)
@@ -326,6 +326,12 @@ def format_report(report: dict, title: str) -> str:
         lines.append(
             f"sensor {s}{on}: {r['cycles']} cycles{rate}, {r['detections']} detections{per}"
         )
+        if not r["cycles"]:
+            logged = ", ".join(report["channels"]) or "none"
+            lines.append(
+                f"  nothing decoded: is its channel in the log (the log's: {logged}), and "
+                "are its ids the profile's (see the channels' unknown ids)?"
+            )
         for key, label in (
             ("range_m", "range m"),
             ("azimuth_deg", "azimuth deg"),

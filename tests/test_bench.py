@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -39,16 +40,35 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
     code = main(["bench", "--quick", "--work", str(tmp_path / "work")])
     out = capsys.readouterr().out
     assert code in (0, 1), out  # 1: some target failed; 2 would be a broken measurement
-    for head in ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency"):
+    for head in (
+        "(a) Clustering",
+        "(b) Replay speed",
+        "(c) Peak memory",
+        "(d) Live latency",
+        "(e) Other radars",
+    ):
         assert head in out
     # every target gets its verdict, in its section and again in the summary
-    for target in ("replay >= 100x real time, pilot", "peak memory of", "latency p95 <= 200 ms"):
+    for target in (
+        "replay >= 100x real time, pilot",
+        "peak memory of",
+        "latency p95 <= 200 ms",
+        "64 slots a cycle replay within 1.5x",
+    ):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
         assert all(ln.split()[0] in ("PASS", "FAIL") for ln in lines), lines
     # scikit-learn ran at the smallest size and found the same clustering as ours
     row = next(ln for ln in out.splitlines() if ln.strip().startswith("200 "))
     assert "ARI 1.000" in row
+    # (e): the same trip in every radar format, the same detections and stall states
+    labels = ("Continental object list", "Toyota TRACK_A/B", "Delphi ESR", "Mando corner")
+    rows = [ln for ln in out.splitlines() if ln.strip().startswith(labels)]
+    assert len(rows) == 4, out
+    assert all(ln.split()[-1] == "17/17" for ln in rows), rows
+    counts = [[t for t in ln.split() if re.fullmatch(r"\d[\d,]*", t)][:2] for ln in rows]
+    assert len({c[1] for c in counts}) == 1  # the same detections in every format
+    assert int(counts[2][0].replace(",", "")) > 5 * int(counts[0][0].replace(",", ""))
     # the baseline's stall states on the pilot trip: compared, and the same as ours
     pilot = next(ln for ln in out.splitlines() if ln.strip().startswith("pilot (shipped)"))
     assert (

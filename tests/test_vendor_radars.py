@@ -7,6 +7,8 @@ side radar look moving)."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 from collections import Counter
@@ -19,6 +21,7 @@ import pytest
 from agent.cli.main import main
 from agent.errors import SkipCounter
 from agent.io.canlog import read_can_log
+from agent.messages import MessageWriter
 from agent.radar.decoder import BusDecoders
 from agent.radar.profile import load_radars
 from agent.replay import replay_trip
@@ -35,7 +38,12 @@ VENDORS = {
     "delphi-esr.toml": "ESR.dbc",
     "mando-corner.toml": "hyundai_kia_mando_corner_radar.dbc",
 }
-SCENES = ("pilot", "street")  # street: oncoming traffic for the moving-object filter
+# The shipped trips' scenes and seed (replay_logs/): a parked row, a lot, a street with
+# oncoming traffic (for the moving-object filter). Pooled, they hold some 100 occupied and 50
+# free stall judgements: one stall that flips is 1-2 points, so the 1-point criterion is on
+# the three together.
+SCENES = ("pilot", "street", "lot")
+SEED = 1
 
 
 def _example(tmp: Path, name: str) -> Path:
@@ -46,34 +54,47 @@ def _example(tmp: Path, name: str) -> Path:
     return tmp / name
 
 
-def _evaluate(trip: Path, capsys) -> dict:
-    capsys.readouterr()
-    assert main(["evaluate", str(trip), "--json"]) == 0
-    return json.loads(capsys.readouterr().out)[trip.name]["total"]
-
-
-def _moving_share(trip: Path) -> float:
-    res = replay_trip(find_trip(trip), keep_results=True)
-    removed: Counter = Counter()
-    for _seg, result, _msg in res.pipeline.results:
-        removed.update(result.diagnostics["removed"])
-    moving = sum(v for k, v in removed.items() if k.startswith("moving"))
-    return moving / res.projected
-
-
 @pytest.fixture(scope="module")
 def trips(tmp_path_factory) -> dict[tuple[str, str], Path]:
     base = tmp_path_factory.mktemp("vendors")
     out = {}
     for scene in SCENES:
         conti = base / f"{scene}-conti"
-        simulate_to_dir(scene, conti, SceneOptions(seed=3))
+        simulate_to_dir(scene, conti, SceneOptions(seed=SEED))
         out[(scene, "conti")] = conti
         for name in VENDORS:
             veh = _example(base / f"files-{name}", name)
             trip = base / f"{scene}-{Path(name).stem}"
-            simulate_to_dir(scene, trip, SceneOptions(seed=3), vehicle_file=veh)
+            simulate_to_dir(scene, trip, SceneOptions(seed=SEED), vehicle_file=veh)
             out[(scene, name)] = trip
+    return out
+
+
+@pytest.fixture(scope="module")
+def scored(trips, tmp_path_factory) -> dict[tuple[str, str], dict]:
+    """Per trip: `parkagent evaluate`'s counts (of the messages of one replay) and the share
+    of placed points the moving-object filter removed."""
+    out_dir = tmp_path_factory.mktemp("messages")
+    out = {}
+    for key, trip in trips.items():
+        res = replay_trip(find_trip(trip), keep_results=True)
+        path = out_dir / f"{key[0]}-{key[1]}.msgpack"
+        with open(path, "wb") as f:
+            w = MessageWriter(f, "msgpack")
+            for m in res.messages:
+                w.write(m)
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            assert main(["evaluate", str(trip), "--messages", str(path), "--json"]) == 0
+        removed: Counter = Counter()
+        for _seg, result, _msg in res.pipeline.results:
+            removed.update(result.diagnostics["removed"])
+        moving = sum(v for k, v in removed.items() if k.startswith("moving"))
+        out[key] = {
+            "total": json.loads(buf.getvalue())[trip.name]["total"],
+            "moving": moving / res.projected,
+            "detections": res.detections,
+        }
     return out
 
 
@@ -84,28 +105,40 @@ def test_the_examples_load_and_say_their_buses():
         assert len(veh.sensors) == 6
         assert sorted(b for bus in setup.buses for b in bus.sensor_ids) == list(range(6))
         assert all(bus.channel for bus in setup.buses)
-    mando = load_radars(*_radar(EXAMPLES / "mando-corner.toml"))
+    v = load_vehicle(EXAMPLES / "mando-corner.toml")
+    mando = load_radars(v.radar, v.sensors)
     assert mando.needs_fd and [len(b.sensor_ids) for b in mando.buses] == [2, 2, 2]
 
 
-def _radar(path):
-    v = load_vehicle(path)
-    return v.radar, v.sensors
+def _pooled(scored, fmt: str) -> tuple[float, float, int, int]:
+    occ = sum(scored[(s, fmt)]["total"]["occupied_observed"] for s in SCENES)
+    free = sum(scored[(s, fmt)]["total"]["free_observed"] for s in SCENES)
+    e1 = sum(scored[(s, fmt)]["total"]["occupied_judged_free"] for s in SCENES)
+    e2 = sum(scored[(s, fmt)]["total"]["free_judged_occupied"] for s in SCENES)
+    return e1 / occ, e2 / free, occ, free
+
+
+@pytest.mark.parametrize("name", list(VENDORS))
+def test_vendor_trips_score_as_the_continental_ones(trips, scored, name):
+    for scene in SCENES:
+        # The trip's vehicle.toml is the example, byte for byte; the same detections.
+        assert (trips[(scene, name)] / "vehicle.toml").read_bytes() == (
+            EXAMPLES / name
+        ).read_bytes()
+        assert scored[(scene, name)]["detections"] == scored[(scene, "conti")]["detections"]
+    t1, t2, occ, free = _pooled(scored, name)
+    c1, c2, c_occ, c_free = _pooled(scored, "conti")
+    assert (occ, free) == (c_occ, c_free) and occ > 80 and free > 40
+    assert abs(t1 - c1) <= 0.01, (t1, c1)
+    assert abs(t2 - c2) <= 0.01, (t2, c2)
 
 
 @pytest.mark.parametrize("scene", SCENES)
 @pytest.mark.parametrize("name", list(VENDORS))
-def test_vendor_trip_scores_as_the_continental_one(trips, scene, name, capsys):
-    trip = trips[(scene, name)]
-    # The trip's vehicle.toml is the example, byte for byte.
-    assert (trip / "vehicle.toml").read_bytes() == (EXAMPLES / name).read_bytes()
-    ours, conti = _evaluate(trip, capsys), _evaluate(trips[(scene, "conti")], capsys)
-    assert ours["occupied_observed"] > 5 and ours["free_observed"] > 2
-    assert abs(ours["type1"] - conti["type1"]) <= 0.01
-    assert abs(ours["type2"] - conti["type2"]) <= 0.01
-    # Parked cars are not taken for moving ones: no more removed as moving than where the
-    # radar says DynProp and both velocity components (the issue's ESR trip lost 73 %).
-    assert _moving_share(trip) <= _moving_share(trips[(scene, "conti")]) + 0.03
+def test_parked_cars_do_not_look_moving(scored, scene, name):
+    """No more of the points removed as moving than where the radar gives DynProp and both
+    velocity components (the issue's ESR lot lost 73 % of its points)."""
+    assert scored[(scene, name)]["moving"] <= scored[(scene, "conti")]["moving"] + 0.03
 
 
 @pytest.mark.parametrize("name", list(VENDORS))
