@@ -214,3 +214,22 @@ def test_the_live_readers_follow_the_channels(tmp_path):
     assert cfg.can_channels == {"can0": "vcan0"}
     with pytest.raises(InputError, match="channels"):
         parse_config({"can": {"channels": {"can0": ""}}}, "/x/agent.toml")
+
+
+def test_sensor_of_message_is_checked(tmp_path):
+    path = _vehicle(tmp_path, extra="sensor_of_message = { TRACK_A_0 = 0, TRACK_A_1 = 3 }",
+                    ch0="", ch1="")  # fmt: skip
+    v = load_vehicle(path)
+    with pytest.raises(InputError, match="sensor 3 is not in"):
+        load_radars(v.radar, v.sensors)
+    path = _vehicle(tmp_path, extra="sensor_of_message = { TRACK_A_0 = 0, TRACK_Z_1 = 1 }",
+                    ch0="", ch1="")  # fmt: skip
+    v = load_vehicle(path)
+    with pytest.raises(InputError, match="TRACK_Z_1, which is not in object_messages"):
+        load_radars(v.radar, v.sensors)
+    # Two sensors on one bus and slots that no one is said to send: which sensor's are they?
+    path = _vehicle(tmp_path, extra="sensor_of_message = { TRACK_A_0 = 0, TRACK_A_1 = 1 }",
+                    ch0="", ch1="")  # fmt: skip
+    v = load_vehicle(path)
+    with pytest.raises(InputError, match="sensor_of_message does not name TRACK_A_2"):
+        load_radars(v.radar, v.sensors)

@@ -12,6 +12,12 @@ it again) is written at its recorded host time relative to the first radar frame
 observed on vcan0 by the harness's own socket. Then SIGTERM, the spool is read and the
 stalls compared with the offline replay.
 
+Several buses. Where the trip's vehicle file names its sensors' channels (Toyota's or the
+Mando radars' buses, docs/vehicles/), each bus gets a vcan of its own (``--channel`` and
+the next numbers: vcan0, vcan1, ...), canplayer maps each logged interface onto its vcan
+and the daemon is started with ``--channel can0=vcan0 ...``; for a CAN FD profile the
+vcans are brought up with MTU 72.
+
 Timing, and what jitter may change. Poses come from the UTC times inside the sentences,
 so they are identical live and offline, and so are the segment cuts (a heading cut is a
 pose event). What differs is where each radar cycle lands on the GPS clock: live, a cycle

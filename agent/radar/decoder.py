@@ -45,6 +45,11 @@ Point profiles (``mando-corner``)
 Time limits compare a frame's time with the reference in both directions and never use a
 running maximum, so a clock step (NTP) costs at most the cycle open at that moment.
 
+Several buses (``BusDecoders``, the sensors naming their channels): one decoder for all,
+each frame keyed by its bus and id, so the same id on two buses is two sensors' message;
+a sensor's cycles are closed and timed by the frames of its own bus only, since each bus
+has its own reader live and their frames need not come in time order.
+
 Never raises for bad frames: unknown ids, short DLCs, object frames with no open cycle, late
 frames and inconsistent cycles are counted in ``skips`` (SkipCounter) by reason.
 

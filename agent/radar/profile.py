@@ -608,6 +608,15 @@ def load_radars(cfg: RadarProfileConfig, sensors: Sequence[SensorMount]) -> Rada
         by_channel.setdefault(s.channel, []).append(s.id)
     if None in by_channel and len(by_channel) > 1:
         raise ctx.bad("name the CAN channel of every sensor, or of none")
+    of_msg = (cfg.options or {}).get("sensor_of_message")
+    if isinstance(of_msg, dict):
+        ids = {s.id for s in sensors}
+        for name, v in of_msg.items():
+            for x in v if isinstance(v, list) else [v]:
+                if isinstance(x, int) and not isinstance(x, bool) and x not in ids:
+                    raise ctx.bad(
+                        f"sensor_of_message: {name} = {v!r}: sensor {x} is not in [[radar.sensors]]"
+                    )
     dbs: dict[Path, cantools.database.can.Database] = {}  # the buses share their DBC
     buses = tuple(
         load_profile(cfg, ids, channel=ch, _dbs=dbs)
@@ -889,14 +898,23 @@ def _load_generic(
             qlayouts[i] = lay
 
     of_msg = _sensor_map(ctx, options, sensor_ids)
+    stray = sorted(set(options.get("sensor_of_message") or {}) - {m.name for m in msgs})
+    if stray:
+        raise ctx.bad(f"sensor_of_message names {stray[0]}, which is not in object_messages")
     shift = options.get("sensor_id_shift")
     if of_msg is not None and shift is not None:
         raise ctx.bad("give sensor_of_message or sensor_id_shift, not both")
     # (sensor, slot, shift in ids) of every object message this bus carries
     plan: list[tuple[int, int, int]] = []
     if of_msg is not None:
+        named = set(options.get("sensor_of_message") or {})
         for slot, m in enumerate(msgs):
             s = of_msg.get(m.name, sensor_ids[0] if len(sensor_ids) == 1 else None)
+            if s is None and m.name not in named:
+                raise ctx.bad(
+                    f"sensor_of_message does not name {m.name}: with sensors "
+                    f"{', '.join(map(str, sensor_ids))} on one bus, say which sends it"
+                )
             if s is not None:
                 plan.append((s, slot, 0))
         silent = [s for s in sensor_ids if s not in {p[0] for p in plan}]
