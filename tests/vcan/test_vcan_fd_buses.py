@@ -141,8 +141,18 @@ def test_fd_frames_on_three_buses_decode_like_the_file(make_vcan, can_utils, man
     assert classic.counts["frames"] == 0
 
 
-def test_classic_vcan_has_the_classic_mtu(vcan):
-    assert mtu_of(vcan) == CAN_MTU
+def test_a_classic_mtu_interface_carries_no_fd_frame(make_vcan, can_utils):
+    """What the daemon warns about (mtu_of): an interface brought up for classic CAN only
+    refuses CAN FD frames, so a CAN FD radar's would never arrive."""
+    iface = make_vcan("vcanclassic")
+    for args in (["down"], ["mtu", str(CAN_MTU)], ["up"]):
+        r = subprocess.run(["ip", "link", "set", iface, *args], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    assert mtu_of(iface) == CAN_MTU
+    fd = subprocess.run(["cansend", iface, "101##1" + "00" * 64], capture_output=True, text=True)
+    assert fd.returncode != 0
+    classic = subprocess.run(["cansend", iface, "123#0102"], capture_output=True, text=True)
+    assert classic.returncode == 0, classic.stderr
 
 
 def test_harness_plays_fd_buses_through_the_daemon(make_vcan, can_utils, mando_trip, tmp_path):
