@@ -292,7 +292,8 @@ class RadarDecoder:
                     rows.append((m.quality_id, KIND_QUALITY, m.sensor, i, lay.min_dlc, 1, b))
         rows = sorted((r[6] << 32 | r[0], *r[1:6]) for r in rows)
         a = np.array(rows, np.uint64).reshape(-1, 6)
-        self._ids = a[:, 0]
+        # One bus: the keys are the ids themselves, matched as the frames' own uint32.
+        self._ids = a[:, 0] if self._multi else a[:, 0].astype(np.uint32)
         self._kind = a[:, 1].astype(np.int8)
         self._sensor = a[:, 2].astype(np.int16)
         self._slot = a[:, 3].astype(np.int32)
@@ -300,7 +301,8 @@ class RadarDecoder:
         self._configured = a[:, 5].astype(bool)
         known = p.bus_known or (frozenset(p.known_ids()),)
         self._known = np.array(
-            sorted(b << 32 | cid for b, ids in enumerate(known) for cid in ids), np.uint64
+            sorted(b << 32 | cid for b, ids in enumerate(known) for cid in ids),
+            np.uint64 if self._multi else np.uint32,
         )
         self._generic_valid = p.generic.valid if p.kind == GENERIC else None
         if p.kind == GENERIC:
@@ -382,8 +384,11 @@ class RadarDecoder:
         self._nframes += n
         t = np.asarray(batch.t, np.float64)
         can_id = np.asarray(batch.can_id, np.uint32)
-        self._fbus = np.zeros(n, np.int64) if bus is None else np.asarray(bus, np.int64)
-        key = (self._fbus.astype(np.uint64) << np.uint64(32)) | can_id.astype(np.uint64)
+        if self._multi:
+            self._fbus = np.zeros(n, np.int64) if bus is None else np.asarray(bus, np.int64)
+            key = (self._fbus.astype(np.uint64) << np.uint64(32)) | can_id.astype(np.uint64)
+        else:
+            key = can_id
 
         hit, li = self._lookup(self._ids, key)
         configured = hit & self._configured[li]

@@ -76,6 +76,18 @@ def ground_speed(
     tangential rate positive counter-clockwise. The first two measured components of
     (vx, vy, range rate, tangential) are used."""
     x = np.asarray(x_m, float)
+    rr_in = np.asarray(range_rate_mps, float)
+    tg_in = np.asarray(tangential_mps, float)
+    if not np.isfinite(rr_in).any() and not np.isfinite(tg_in).any():
+        # Components along the sensor's axes only (the Continental object list, Toyota's
+        # longitudinal speed): orthogonal, no solving (the live path's common case).
+        vx = np.broadcast_to(np.asarray(vx_mps, float), x.shape)
+        vy = np.broadcast_to(np.asarray(vy_mps, float), x.shape)
+        gx, gy = vx + ex_of(ego_vx_mps, x), vy + ex_of(ego_vy_mps, x)
+        fx, fy = np.isfinite(vx), np.isfinite(vy)
+        speed = np.where(fx & fy, np.hypot(gx, gy), np.where(fx, np.abs(gx), np.abs(gy)))
+        kind = np.where(fx & fy, VEL_FULL, np.where(fx, VEL_LONG, np.where(fy, VEL_LAT, VEL_NONE)))
+        return speed, kind.astype(np.int8)
     y = np.asarray(y_m, float)
     r = np.hypot(x, y)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -122,6 +134,10 @@ def velocity_kind(vx, vy, range_rate, tangential) -> np.ndarray:
     """The VEL_* kind of each detection from which of its components are measured."""
     have = np.stack([np.isfinite(np.asarray(v, float)) for v in (vx, vy, range_rate, tangential)])
     return _kinds(have, have.sum(axis=0))
+
+
+def ex_of(v, like: np.ndarray) -> np.ndarray:
+    return np.broadcast_to(np.asarray(v, float), like.shape)
 
 
 def _kinds(have: np.ndarray, n_have: np.ndarray) -> np.ndarray:
