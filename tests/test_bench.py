@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -43,7 +44,14 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
     # the exit status says what the verdicts say: 0 all passed, 1 one failed (2 would be a
     # measurement that could not be made)
     assert code == (1 if "FAIL" in verdicts else 0), out
-    heads = ("(a) Clustering", "(b) Replay speed", "(c) Peak memory", "(d) Live latency", "(e) The")
+    heads = (
+        "(a) Clustering",
+        "(b) Replay speed",
+        "(c) Peak memory",
+        "(d) Live latency",
+        "(e) The",
+        "(f) Other radars",
+    )
     for head in heads:
         assert head in out
     # every target gets its verdict, in its section and again in the summary
@@ -52,6 +60,7 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         "peak memory of",
         "latency p95 <= 200 ms",
         "/free within 300 m of a 20,000-stall map",
+        "64 slots a cycle replay within 1.5x",
     ):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
@@ -67,6 +76,15 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
     # the resampled segment's row is labelled with its real size (10,000 points in --quick)
     assert any(ln.strip().startswith("10k, pilot") for ln in out.splitlines()), out
     assert not any(ln.strip().startswith("50k") for ln in out.splitlines())
+    # (e): the same trip in every radar format, the same detections and stall states
+    labels = ("Continental object list", "Toyota TRACK_A/B", "Delphi ESR", "Mando corner")
+    rows = [ln for ln in out.splitlines() if ln.strip().startswith(labels)]
+    assert len(rows) == 4, out
+    assert all(ln.split()[-1] == "17/17" for ln in rows), rows
+    # columns: format, frames, detections, replay, ratio, stalls (two spaces or more apart)
+    counts = [re.split(r"\s{2,}", ln.strip())[1:3] for ln in rows]
+    assert len({c[1] for c in counts}) == 1  # the same detections in every format
+    assert int(counts[2][0].replace(",", "")) > 5 * int(counts[0][0].replace(",", ""))
     # the baseline's stall states on the pilot trip: compared, and the same as ours
     pilot = next(ln for ln in out.splitlines() if ln.strip().startswith("pilot (shipped)"))
     assert (

@@ -3,11 +3,12 @@ would have delivered them (radar frames and GPS fixes interleaved by receive tim
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from agent.car.can_frames import FrameBatch
 from agent.car.gps.fixes import Fixes
 from agent.car.io.canlog import read_can_log
 from agent.car.io.nmealog import read_nmea_log
@@ -64,59 +65,31 @@ def replay_trip(
         seq_start=seq_start,
         seq_source=seq_source,
     )
-    key = fixes_time_key(fixes) if len(fixes) else None
-    if key is not None and np.any(np.diff(key) < 0):
-        order = np.argsort(key, kind="stable")
-        fixes, key = fixes.take(order), key[order]
-    pushed = 0
     messages: list[dict] = []
     seen_ids: set[int] = set()
+    counts = {"frames": 0, "radar": 0}
+    radar_ids = list(pipe.front.profile.can_ids())
 
-    def push_fixes_until(t: float) -> None:
-        nonlocal pushed
-        if key is None:
-            return
-        end = int(np.searchsorted(key, t, side="right"))
-        if end > pushed:
-            messages.extend(pipe.push_fixes(fixes.take(slice(pushed, end))))
-            pushed = end
+    def checked(batches: Iterable[FrameBatch]) -> Iterator[FrameBatch]:
+        """The log's batches as read, counted; ids seen until the first radar frame."""
+        for batch in batches:
+            if counts["radar"] == 0:
+                counts["radar"] = int(np.isin(batch.can_id, radar_ids).sum())
+                if counts["radar"] == 0:
+                    seen_ids.update(np.unique(batch.can_id).tolist())
+            counts["frames"] += len(batch)
+            yield batch
 
-    frames = 0
-    radar_ids = set(pipe.front.profile.can_ids())
-    radar_frames = 0
-    for batch in read_can_log(trip.radar, skips, fast=fast_can):
-        if radar_frames == 0:
-            radar_frames = int(np.isin(batch.can_id, list(radar_ids)).sum())
-            if radar_frames == 0:
-                seen_ids.update(np.unique(batch.can_id).tolist())
-        n_read = len(batch)
-        if key is not None:
-            batch = _near_the_fixes(batch, key, skips)
-        if not len(batch):
-            frames += n_read
-            continue
-        # Within a big batch the frames are pushed in slices of about a second, so that
-        # the pipeline sees the same interleaving as a live bus. (Where the second
-        # changes, not an array of every second from the first frame to the last: that
-        # one would be as long as the timestamps say, not as the log is.)
-        sec = np.floor(batch.t - batch.t[0])
-        edges = np.concatenate([np.flatnonzero(np.diff(sec) != 0) + 1, [len(batch)]])
-        start = 0
-        for end in edges:
-            if end <= start:
-                continue
-            part = batch.take(slice(start, int(end)))
-            push_fixes_until(float(part.t[-1]) + GPS_LEAD_S)
-            messages.extend(pipe.push_frames(part))
-            start = int(end)
-        frames += n_read
-        if progress is not None:
-            progress(frames)
-    if frames == 0:
+    batches = checked(read_can_log(trip.radar, skips, fast=fast_can))
+    for kind, item in interleave(batches, fixes, skips, progress):
+        if kind == "fixes":
+            messages.extend(pipe.push_fixes(item))
+        else:
+            messages.extend(pipe.push_frames(item))
+    if counts["frames"] == 0:
         raise no_frames_error(trip.radar, skips)
-    if radar_frames == 0:
-        raise not_radar_error(trip.radar, frames, seen_ids, vehicle, pipe.front.profile)
-    push_fixes_until(np.inf)
+    if counts["radar"] == 0:
+        raise not_radar_error(trip.radar, counts["frames"], seen_ids, vehicle, pipe.front.profile)
     messages.extend(pipe.close())
     front = pipe.front
     skips.merge(front.stats.skips)
@@ -131,6 +104,65 @@ def replay_trip(
         duration_s=duration,
         pipeline=pipe,
     )
+
+
+def interleave(
+    batches: Iterable[FrameBatch],
+    fixes: Fixes,
+    skips: SkipCounter | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Iterator[tuple[str, FrameBatch | Fixes]]:
+    """("frames", batch) and ("fixes", fixes) items in the order a live bus and receiver
+    would have delivered them: the fixes up to GPS_LEAD_S ahead of the frames, the frames
+    in slices of about a second, the rest of the fixes at the end. Frames far from every
+    fix are left out (counted in ``skips``). ``progress`` is told the frames read so far
+    after each log batch."""
+    skips = skips if skips is not None else SkipCounter()
+    key = fixes_time_key(fixes) if len(fixes) else None
+    if key is not None and np.any(np.diff(key) < 0):
+        order = np.argsort(key, kind="stable")
+        fixes, key = fixes.take(order), key[order]
+    pushed = 0
+
+    def fixes_until(t: float) -> Fixes | None:
+        nonlocal pushed
+        if key is None:
+            return None
+        end = int(np.searchsorted(key, t, side="right"))
+        if end <= pushed:
+            return None
+        part = fixes.take(slice(pushed, end))
+        pushed = end
+        return part
+
+    frames = 0
+    for batch in batches:
+        n_read = len(batch)
+        if key is not None:
+            batch = _near_the_fixes(batch, key, skips)
+        if len(batch):
+            # Within a big batch the frames are pushed in slices of about a second, so
+            # that the pipeline sees the same interleaving as a live bus. (Where the
+            # second changes, not an array of every second from the first frame to the
+            # last: that one would be as long as the timestamps say, not as the log is.)
+            sec = np.floor(batch.t - batch.t[0])
+            edges = np.concatenate([np.flatnonzero(np.diff(sec) != 0) + 1, [len(batch)]])
+            start = 0
+            for end in edges:
+                if end <= start:
+                    continue
+                part = batch.take(slice(start, int(end)))
+                f = fixes_until(float(part.t[-1]) + GPS_LEAD_S)
+                if f is not None:
+                    yield "fixes", f
+                yield "frames", part
+                start = int(end)
+        frames += n_read
+        if progress is not None:
+            progress(frames)
+    f = fixes_until(np.inf)
+    if f is not None:
+        yield "fixes", f
 
 
 def _near_the_fixes(batch, key: np.ndarray, skips: SkipCounter):
@@ -157,10 +189,10 @@ def fixes_time_key(fixes: Fixes) -> np.ndarray:
 def no_frames_error(path, skips: SkipCounter) -> InputError:
     """A radar log with no frame in it: empty, or every line damaged. Fatal, since nothing
     the trip could say would be true (a trip with no detections reports no stall)."""
-    from agent.car.io.canlog import R_DAMAGED, R_EMPTY, R_ERROR, R_FD, R_REMOTE, R_UNREADABLE
+    from agent.car.io.canlog import R_DAMAGED, R_EMPTY, R_ERROR, R_REMOTE, R_UNREADABLE
 
     mine = SkipCounter()  # the radar log's own skips, not the map's or the NMEA log's
-    for reason in (R_DAMAGED, R_ERROR, R_REMOTE, R_FD, R_UNREADABLE):
+    for reason in (R_DAMAGED, R_ERROR, R_REMOTE, R_UNREADABLE):
         if skips.counts.get(reason):
             mine.skip(reason, n=skips.counts[reason])
             mine.examples[reason] = list(skips.examples.get(reason, []))

@@ -17,6 +17,7 @@ SUBCOMMANDS = (
     "replay",
     "evaluate",
     "messages",
+    "inspect",
     "simulate",
     "run",
     "record",

@@ -22,15 +22,20 @@ def add_parser(sub) -> None:
         "record",
         help="record the CAN bus and the GPS into a trip directory",
         description=(
-            "Records every frame on the CAN interface (candump -L format, as canplayer "
-            "reads it) and every NMEA line from the serial receiver, stamped with the host "
-            "receive time, into DIR/radar.log and DIR/gps.nmea, flushed as they come. "
-            "Stops on SIGINT/SIGTERM or after --duration seconds."
+            "Records every frame on the CAN interfaces (candump -L format, as canplayer "
+            "reads it, each frame with its interface's name; CAN FD frames as ##) and every "
+            "NMEA line from the serial receiver, stamped with the host receive time, into "
+            "DIR/radar.log and DIR/gps.nmea, flushed as they come. Stops on SIGINT/SIGTERM "
+            "or after --duration seconds."
         ),
     )
     p.add_argument("--out", required=True, metavar="DIR", help="the trip directory to write")
     p.add_argument(
-        "--channel", default="can0", metavar="IFACE", help="CAN interface to record (default can0)"
+        "--channel",
+        action="append",
+        metavar="IFACE",
+        help="a CAN interface (repeat for several buses; default can0); classic and CAN FD "
+        "frames are recorded",
     )
     p.add_argument(
         "--interface",
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
     from agent.car.interfaces.opening import first_open_error, first_open_failures
     from agent.car.interfaces.socketcan import CanReader
-    from agent.car.io.candump import format_candump
+    from agent.car.io.candump import write_frames
 
     t_start = time.monotonic()
     deadline = t_start + args.duration if args.duration is not None else None
@@ -77,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(given, "no such file")
     out = Path(args.out)
     inbox: queue.Queue = queue.Queue(maxsize=8192)
-    readers = [CanReader(args.channel, None, inbox, args.interface)]
+    channels = args.channel or ["can0"]
+    readers = [CanReader(ch, None, inbox, args.interface, fd=True) for ch in channels]
+    cans = list(readers)
     if args.gps_device:
         from agent.car.interfaces.serialgps import SerialGpsReader
 
@@ -120,18 +127,21 @@ def run(args: argparse.Namespace) -> int:
         # Ready once the bus is open (with --wait it may take a while, said once); the
         # --duration deadline holds meanwhile too.
         t_say = time.monotonic() + 2.0
-        while not readers[0].connected.is_set() and not over():
+        while not all(r.connected.is_set() for r in cans) and not over():
             if time.monotonic() > t_say:
-                print(
-                    f"parkagent: waiting for {args.channel}: {readers[0].last_error}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+                for r in cans:
+                    if not r.connected.is_set():
+                        print(
+                            f"parkagent: waiting for {r.channel}: {r.last_error}",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                 t_say = float("inf")
             stop.wait(0.02)
-        opened = readers[0].connected.is_set()
+        opened = all(r.connected.is_set() for r in cans)
         if opened:
-            print(f"parkagent: recording {args.channel} into {out}", file=sys.stderr, flush=True)
+            names = ", ".join(channels)
+            print(f"parkagent: recording {names} into {out}", file=sys.stderr, flush=True)
             print("parkagent: ready", file=sys.stderr, flush=True)
 
         def drain(timeout: float) -> None:
@@ -146,12 +156,7 @@ def run(args: argparse.Namespace) -> int:
                 wrote = True
                 kind, payload = item
                 if kind == "frames":
-                    radar.write(
-                        format_candump(
-                            payload.t, payload.can_id, payload.data, dlc=payload.dlc,
-                            iface=args.channel,
-                        )
-                    )  # fmt: skip
+                    write_frames(radar, payload)
                     frames += len(payload)
                 elif kind == "nmea":
                     gps.write("".join(line + "\n" for line in payload))
@@ -189,8 +194,12 @@ def run(args: argparse.Namespace) -> int:
                 out.rmdir()  # only if empty
     if not opened and not stop.is_set():
         print(
-            f"parkagent: {args.channel} never opened within the {args.duration:g} s: "
-            f"{readers[0].last_error}",
+            "parkagent: "
+            + ", ".join(
+                f"{r.channel} never opened within the {args.duration:g} s: {r.last_error}"
+                for r in cans
+                if not r.counts.get("opened")
+            ),
             file=sys.stderr,
         )
         return 1

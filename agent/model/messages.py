@@ -136,7 +136,7 @@ def _is_id(v) -> bool:
 
 
 def validate_message(msg, tree_checked: bool = False) -> str | None:
-    """None for a well-formed occupancy message (interfaces.md section 6), else why not (a
+    """None for a well-formed occupancy message (docs/formats.md §6), else why not (a
     counter reason). What every reader of messages from outside checks before use: the
     fusion ingest, the car's own map rebuilt from its spool, the evaluation.
     ``tree_checked``: the value came from ``agent.model.bounds.unpack_record`` (or

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 from hypothesis import strategies as st
 
+from agent.car.can_frames import FD_LENGTHS
 from agent.lab.fuzz import seeds
 from agent.lab.fuzz import strategies as fs
 from agent.model.errors import SkipCounter
@@ -64,7 +65,9 @@ def _frames(batches) -> list[tuple]:
     out = []
     for b in batches:
         expect(len(b.t) == len(b.can_id) == len(b.dlc) == b.data.shape[0], "ragged batch")
-        expect(bool((b.dlc <= 8).all()), "dlc > 8")
+        expect(bool((b.dlc <= b.data.shape[1]).all()), "dlc beyond the data")
+        expect(bool((b.dlc[~b.fd] <= 8).all()), "a classic frame's dlc > 8")
+        expect(bool(np.isin(b.dlc[b.fd], FD_LENGTHS).all()), "a CAN FD length that is none")
         for i in range(len(b)):
             out.append((float(b.t[i]), int(b.can_id[i]), int(b.dlc[i]), bytes(b.data[i])))
     return out
@@ -576,8 +579,12 @@ def check_pipeline(data) -> None:
         _done(p)
     from unittest import mock
 
-    prof = seeds.profiles()["conti"]  # the vehicle's: loading its DBC costs 0.3 s an input
-    with mock.patch("agent.car.pipeline.load_profile", lambda cfg, ids: prof):
+    from agent.car.radar.profile import load_radars
+
+    if "radars" not in _CAR:  # the vehicle's: loading its DBC costs 0.3 s an input
+        _CAR["radars"] = load_radars(_vehicle().radar, _vehicle().sensors)
+    radars = _CAR["radars"]
+    with mock.patch("agent.car.pipeline.load_radars", lambda cfg, sensors: radars):
         pipe = Pipeline(_vehicle(), _stall_map())
     msgs = []
     half = len(gps_lines) // 2
