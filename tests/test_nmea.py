@@ -368,3 +368,11 @@ def test_read_corpus_log_with_locations():
     assert skips.counts["nmea: bad checksum"] == 23
     assert skips.examples["nmea: bad checksum"][0].endswith("firefly-II.log:6")
     assert (f.quality == 0).all()
+
+
+def test_a_zda_with_a_year_beyond_any_calendar_is_ignored_not_an_internal_error():
+    # found by the fuzzer: a ten-digit year overflowed the C int of datetime.date
+    lines = [nmea("GPZDA,123519.00,14,05,2222222024,00,00"), rmc(), gga(), rmc(t="123520.00")]
+    fixes, p = parse(lines)
+    assert "nmea: unparseable line" not in p.skips.counts, p.skips.counts
+    assert len(fixes) >= 1 and np.isfinite(fixes.t_utc).all()

@@ -491,7 +491,7 @@ class NmeaParser:
         tod = _tod_s(_field0(msg))
         try:
             day = date(int(msg.year), int(msg.month), int(msg.day)).toordinal() - _EPOCH_ORDINAL
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # a year of ten digits overflows C int
             return
         if tod is not None and math.isnan(self._ref_t):
             self._ref_t = day * _DAY_S + tod
