@@ -159,12 +159,14 @@ def test_load_generator_makes_real_object_lists_and_a_drive():
     """The --load stream is object-list cycles the decoder really decodes, and its NMEA
     drive places the parked cars where they are: the benchmark exercises the whole path."""
     from agent.car.can_frames import FrameBatch
+    from agent.car.driver import Driver
     from agent.car.pipeline import Pipeline
     from agent.cli.harness import LoadDrive, load_frames
     from agent.model.vehicle import load_vehicle
 
     vehicle = load_vehicle(PILOT / "vehicle.toml")
     pipe = Pipeline(vehicle)
+    driver = Driver(pipe.front)
     drive = LoadDrive()
     seconds, fps = 12.0, 4000.0
     t_rel, ids, payloads = load_frames(pipe.front.profile, vehicle, drive, seconds, fps)
@@ -188,10 +190,10 @@ def test_load_generator_makes_real_object_lists_and_a_drive():
                 for k in range(10)
                 for x in drive.fix_lines(k * 0.1, t0 + k * 0.1)
             ] + lines
-        msgs += pipe.push_nmea(lines)
+        msgs += pipe.process(driver.nmea(lines))
         sel = (frames.t >= t0 + sec) & (frames.t < t0 + sec + 1)
-        msgs += pipe.push_frames(frames.take(sel))
-    msgs += pipe.close()
+        msgs += pipe.process(driver.frames(frames.take(sel)))
+    msgs += pipe.process(driver.close())
     st = pipe.front.stats
     assert st.detections > 0.9 * (len(t_rel) - len(t_rel) / 94) / 3  # ~1 status : 3 per object
     assert st.projected > 0.9 * st.detections

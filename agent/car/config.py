@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.car.segmenter import GPS_LOSS_S
 from agent.car.sinks import SINK_KEYS
 from agent.model.bounds import parse_toml
 from agent.model.errors import InputError
@@ -35,7 +36,7 @@ class AgentConfig:
     gps_baud: int = 9600
     gpsd_host: str = "127.0.0.1"
     gpsd_port: int = 2947
-    gps_loss_s: float = 3.0
+    gps_loss_s: float = GPS_LOSS_S  # agent.car.segmenter says why
     key_file: Path | None = None  # the vehicle's HMAC key (agent.model.auth's key file)
     calibration_file: Path | None = None  # measured error rates: the car keeps its own map
     own_map: str = "own_map.geojson"  # relative to the state directory

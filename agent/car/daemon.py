@@ -4,26 +4,22 @@ Threads, and why:
 - one reader thread per source (CAN, GPS), so that receiving never waits on anything: a
   reader hands batches to the bounded ``inbox`` without blocking and counts what did not
   fit;
-- the main thread runs the FrontEnd (decode, project, segment: vectorised and cheap) and
-  handles signals, the GPS-loss rule, STATUS and the systemd watchdog (pinged from this
-  loop, so a wedged front end stops the pings and systemd restarts the agent);
+- the main thread runs the driver and its FrontEnd (agent.car.driver: the same scheduling,
+  GPS-loss and quiet-radar rules as the replay; decode, project, segment: vectorised and
+  cheap) and handles signals, STATUS and the systemd watchdog (pinged from this loop, so a
+  wedged front end stops the pings and systemd restarts the agent);
 - one worker thread runs the SegmentProcessor (clustering, SVMs, matching) and writes to
   the sinks, so that a slow segment never holds up the front end or the watchdog.
 
-Rules on top of the pipeline's:
-- GPS loss (no fix for ``gps_loss_s``) closes the open segment at once, so its message is
-  not held back by an outage of unknown length; while the GPS stays away, the detections
-  that can never be placed are dropped (and counted) once a second instead of piling up.
-- A radar that has gone quiet (link down, sensor off) for ``RADAR_IDLE_S`` no longer holds
-  back the segments that the GPS has closed.
+Rules on top of the driver's:
 - Memory is bounded: the inbox holds at most ``INBOX_BATCHES`` batches, the worker queue
   ``WORK_SEGMENTS`` segments (the segmenter caps a segment at 600 m / 300 s), and the pose
   track, clock window and decoder keep only a few seconds.
 - Catching up: each turn of the main loop takes everything waiting in the inbox and pushes
   it as one NMEA push and one frame batch, so a front end that fell behind does bigger,
-  not more, pushes; the GPS-loss and drain rules hold off while it is behind, and a stall
-  of the whole process (the GIL held by a long C call, a throttled CPU) is not counted as
-  time without fixes.
+  not more, pushes; the driver's clock is then the inputs' own receive times (the wall
+  clock is given to it only when nothing waits), and a stall of the whole process (the GIL
+  held by a long C call, a throttled CPU) is not counted as time without fixes.
 
 On SIGTERM or SIGINT the readers stop (handing over what the kernel already held), the
 open segment is closed and processed, the sinks are flushed and closed, and the process
@@ -48,15 +44,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.car.can_frames import FrameBatch
+from agent.car.driver import RADAR_IDLE_S, Driver
 from agent.car.pipeline import FrontEnd, SegmentProcessor
 from agent.car.points import Segment
+from agent.car.segmenter import GPS_LOSS_S
 from agent.model.errors import InputError
 
 INBOX_BATCHES = 4096  # ~80 s of CAN batches at 20 ms: the front end is far faster
 WORK_SEGMENTS = 8  # closed segments waiting for the worker; one is ~a minute of driving
 STATUS_EVERY_S = 5.0
-RADAR_IDLE_S = 2.0  # no frame for this long: the radar is not about to deliver old ones
-DRAIN_EVERY_S = 1.0
 READY_WAIT_S = 2.0  # how long READY waits for the CAN bus to open (it may never, at boot)
 MERGE_FRAMES = 20000  # at most this many frames (~2.5 s of a full bus) pushed at once
 PUMP_ITEMS = 4096  # inbox items taken per turn of the main loop
@@ -107,7 +103,7 @@ class Daemon:
     def __init__(
         self,
         parts: DaemonParts,
-        gps_loss_s: float = 3.0,
+        gps_loss_s: float = GPS_LOSS_S,
         status_interval_s: float = STATUS_EVERY_S,
         stats_path: str | Path | None = None,
         log=None,
@@ -120,6 +116,7 @@ class Daemon:
         self.p = parts
         self.require_open = require_open
         self.gps_loss_s = gps_loss_s
+        self.driver = Driver(parts.front, gps_loss_s, on_event=self._gps_event)
         self.status_interval_s = status_interval_s
         self.stats_path = Path(stats_path) if stats_path else None
         self.log = log or (lambda text: print(text, file=sys.stderr, flush=True))
@@ -131,12 +128,7 @@ class Daemon:
         self._work: queue.Queue[Segment | None] = queue.Queue(maxsize=WORK_SEGMENTS)
         self._worker = threading.Thread(target=self._work_loop, name="segments", daemon=True)
         self._started_mono = time.monotonic()
-        self._last_fix_mono: float | None = None
         self._last_frames_mono: float | None = None
-        self._frames_since_fix_mono: float | None = None  # first batch after the last fix
-        self._next_drain = 0.0
-        self._next_idle = 0.0
-        self._gps_lost = False
         self._newest_frame_t = -math.inf  # receive time of the newest frame handled
         self._state = "starting"
 
@@ -176,13 +168,11 @@ class Daemon:
                 now = time.monotonic()
                 self._discount_stall(now - prev)
                 prev = now
-                # The GPS-loss and drain rules judge by what has been handled; with more
-                # than a few batches (tens of ms) waiting in the inbox the daemon is behind,
-                # and a fix may be among them: the GPS is not known to be silent.
+                # The driver's rules judge by what has been handled; with more than a few
+                # batches (tens of ms) waiting in the inbox the daemon is behind, and a fix
+                # may be among them: the wall clock is not given to the driver then.
                 if self.p.inbox.qsize() < BEHIND_ITEMS:
-                    self._check_gps_loss(now)
-                    self._drain_unplaceable(now)
-                self._radar_idle(now)
+                    self._queue(self.driver.tick(time.time()))
                 self._check_readers()
                 self.p.notifier.tick()
                 if now >= next_status:
@@ -272,24 +262,15 @@ class Daemon:
 
     def _handle(self, item) -> None:
         kind, payload = item
-        front = self.p.front
         if kind == "frames":
-            now = time.monotonic()
-            self._last_frames_mono = now
+            self._last_frames_mono = time.monotonic()
             if len(payload):
                 self._newest_frame_t = max(self._newest_frame_t, float(payload.t[-1]))
-            if self._frames_since_fix_mono is None:
-                self._frames_since_fix_mono = now
-            segments = front.push_frames(payload)
+            segments = self.driver.frames(payload)
         elif kind == "nmea":
-            before = front.stats.fixes
-            segments = front.push_nmea(payload)
-            if front.stats.fixes > before:
-                self._fix_seen()
+            segments = self.driver.nmea(payload)
         elif kind == "fixes":
-            segments = front.push_fixes(payload)
-            if len(payload):
-                self._fix_seen()
+            segments = self.driver.fixes(payload)
         else:
             return
         self._queue(segments)
@@ -308,56 +289,20 @@ class Daemon:
         """A turn of the main loop waits at most 0.1 s for input. A much longer turn means
         the process itself did not run (a long C call on the worker holding the GIL, a
         swapped or throttled machine), and the GPS reader did not either: that time is not
-        time without fixes, so the GPS-loss and drain clocks are moved on by it."""
+        time without fixes (the driver's GPS-loss clock is moved on by it)."""
         stall = loop_s - 0.1
         if stall < STALL_S:
             return
         self.counts["main_loop_stalls"] += 1
-        if self._last_fix_mono is not None:
-            self._last_fix_mono += stall
-        if self._frames_since_fix_mono is not None:
-            self._frames_since_fix_mono += stall
+        self.driver.stalled(stall)
 
-    def _fix_seen(self) -> None:
-        self._last_fix_mono = time.monotonic()
-        self._frames_since_fix_mono = None
-        if self._gps_lost:
-            self._gps_lost = False
-            self.counts["gps_back"] += 1
-            self.log("parkagent: GPS back")
-
-    def _check_gps_loss(self, now: float) -> None:
-        """GPS lost: the open segment is closed now rather than when the fixes return,
-        so its message is not held back by an outage of unknown length."""
-        if self._last_fix_mono is None or self._gps_lost:
-            return
-        if now - self._last_fix_mono > self.gps_loss_s:
-            self._gps_lost = True
-            self.counts["gps_lost"] += 1
+    def _gps_event(self, kind: str) -> None:
+        """The driver's GPS-loss rule changed state: counted and logged."""
+        self.counts[kind] += 1
+        if kind == "gps_lost":
             self.log("parkagent: GPS lost: closing the open segment")
-            self._queue(self.p.front.close_segment())
-
-    def _drain_unplaceable(self, now: float) -> None:
-        """Radar detections wait in the front end for the fix after them. While there is
-        no GPS (lost, not yet found, or no receiver) that fix never comes: drop them once
-        a second (counted as 'no GPS fix within tolerance') instead of keeping them all."""
-        since = self._frames_since_fix_mono
-        if since is None or now - since <= self.gps_loss_s or now < self._next_drain:
-            return
-        if self._last_fix_mono is not None and now - self._last_fix_mono <= self.gps_loss_s:
-            return
-        self._next_drain = now + DRAIN_EVERY_S
-        self._queue(self.p.front.close_segment())
-
-    def _radar_idle(self, now: float) -> None:
-        """The front end holds a closed segment until the radar has delivered everything
-        up to its end; a radar that went quiet would hold it forever. After RADAR_IDLE_S
-        without a frame, nothing older than that is still coming."""
-        last = self._last_frames_mono
-        if last is None or now - last < RADAR_IDLE_S or now < self._next_idle:
-            return
-        self._next_idle = now + DRAIN_EVERY_S
-        self._queue(self.p.front.radar_quiet_until(time.time() - RADAR_IDLE_S))
+        else:
+            self.log("parkagent: GPS back")
 
     def _check_readers(self) -> None:
         for r in self.p.readers:
@@ -391,7 +336,7 @@ class Daemon:
                 self._handle(self.p.inbox.get_nowait())
             except queue.Empty:
                 break
-        self._queue(self.p.front.close(), block=True)
+        self._queue(self.driver.close(), block=True)
         self._work.put(None)
         self._worker.join()
         self.p.sinks.flush()
@@ -477,11 +422,12 @@ class Daemon:
             else:
                 state = "connected" if snap["connected"] else "disconnected"
                 parts.append(f"gps {state}")
-        if self._last_fix_mono is None:
+        age = self.driver.fix_age_s  # stalls discounted
+        if age is None:
             parts.append("no fix yet")
         else:
-            age = max(0.0, time.monotonic() - self._last_fix_mono)  # stalls moved it on
-            parts.append(f"{f.fixes} fixes ({'LOST' if self._gps_lost else 'ok'}, {age:.1f} s ago)")
+            lost = "LOST" if self.driver.gps_lost else "ok"
+            parts.append(f"{f.fixes} fixes ({lost}, {age:.1f} s ago)")
         lag = self.radar_lag_s()
         flowing = (
             self._last_frames_mono is not None

@@ -1,8 +1,9 @@
 """The one pipeline that both the offline replay and the live daemon run.
 
-Like openpilot's radard, the logic is pure and the sources are injected: a source pushes
-CAN frame batches and NMEA lines (or fixes from gpsd) in the order it received them, and
-gets back closed segments (``FrontEnd``) and occupancy messages (``SegmentProcessor``).
+Like openpilot's radard, the logic is pure and the sources are injected: the driver
+(agent.car.driver, which both run) pushes CAN frame batches and fixes in the order it
+schedules them, and gets back closed segments (``FrontEnd``) and occupancy messages
+(``SegmentProcessor``).
 ``Pipeline`` joins the two synchronously, which is what a replay wants; the daemon runs the
 ``SegmentProcessor`` on a worker thread so that receiving never waits on clustering.
 
@@ -15,7 +16,7 @@ counted).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,7 +32,7 @@ from agent.car.radar.decoder import BusDecoders
 from agent.car.radar.detections import Detections
 from agent.car.radar.motion import ground_speed, sensor_velocity
 from agent.car.radar.profile import load_radars
-from agent.car.segmenter import Segmenter, SegmenterParams
+from agent.car.segmenter import Segmenter
 from agent.model.errors import InputError, SkipCounter
 from agent.model.projection import UtmProjection
 from agent.model.vehicle import VehicleConfig
@@ -41,7 +42,7 @@ from agent.model.vehicle import VehicleConfig
 # all come out of the decoder.
 RADAR_SETTLE_S = 0.5
 # Poses older than this behind the newest fix are forgotten: no detection arrives that late
-# (a live radar and GPS run in step; a replay feeds the GPS at most GPS_LEAD_S ahead), and
+# (the driver feeds the GPS at most a couple of seconds ahead of the radar), and
 # the segmenter keeps its own copy of the poses of the open segment. Bounds memory.
 POSE_RETAIN_S = 10.0
 
@@ -62,7 +63,6 @@ class FrontEnd:
         self,
         vehicle: VehicleConfig,
         projection: UtmProjection | None = None,
-        segmenter_params: SegmenterParams | None = None,
     ):
         self.vehicle = vehicle
         # One profile per CAN bus the sensors name (agent.car.radar.profile); a bad one
@@ -78,7 +78,7 @@ class FrontEnd:
         self.nmea = NmeaParser()
         self.clock = ClockSync()
         self.track = PoseTrack(projection, vehicle.antenna_x_m, vehicle.antenna_y_m)
-        self.segmenter = Segmenter(segmenter_params)
+        self.segmenter = Segmenter()
         self.stats = FrontEndStats()
         self._pending: list[Detections] = []  # decoded, waiting for the GPS to cover them
         self._radar_latest_host_t = -np.inf
@@ -120,11 +120,6 @@ class FrontEnd:
         if np.isfinite(self._radar_latest_host_t):
             self._radar_latest_host_t = max(self._radar_latest_host_t, float(host_t))
         return self._advance()
-
-    def push_nmea(self, lines: Iterable[str], where_prefix: str = "", first_line: int = 1):
-        return self.push_fixes(
-            self.nmea.feed(lines, where_prefix=where_prefix, first_line=first_line)
-        )
 
     def push_fixes(self, fixes: Fixes) -> list[Segment]:
         if not len(fixes):
@@ -175,6 +170,20 @@ class FrontEnd:
         self._project_ready(final=True)
         segments = self.segmenter.close()
         return segments
+
+    def drop_unplaceable(self, until_host_t: float) -> list[Segment]:
+        """No GPS for a while: the detections received up to ``until_host_t`` that wait
+        for a fix after them get none; they are projected now (what cannot be placed is
+        dropped and counted). Later ones, and the parser's open epoch, stay: the GPS may be
+        coming back with them."""
+        if self._pending:
+            det = Detections.concat(self._pending)
+            old = det.t <= until_host_t
+            self._pending = [det.take(old)] if old.any() else []
+            self._project_ready(final=True)
+            if not old.all():
+                self._pending = [det.take(~old)]
+        return self._advance()
 
     # -- internals -----------------------------------------------------------------------
 
@@ -343,7 +352,6 @@ class Pipeline:
         vehicle: VehicleConfig,
         stall_map=None,
         detect_params=None,
-        segmenter_params: SegmenterParams | None = None,
         emit: Callable[[dict], None] | None = None,
         seq_start: int = 1,
         projection: UtmProjection | None = None,
@@ -351,7 +359,7 @@ class Pipeline:
         mean_shift=None,
         seq_source: Callable[[], int] | None = None,
     ):
-        self.front = FrontEnd(vehicle, projection, segmenter_params)
+        self.front = FrontEnd(vehicle, projection)
         self.processor = SegmentProcessor(
             vehicle,
             stall_map,
@@ -365,18 +373,16 @@ class Pipeline:
         self.results: list[tuple[Segment, object, dict]] = []
 
     def push_frames(self, batch: FrameBatch) -> list[dict]:
-        return self._process(self.front.push_frames(batch))
-
-    def push_nmea(self, lines: Iterable[str], where_prefix: str = "", first_line: int = 1):
-        return self._process(self.front.push_nmea(lines, where_prefix, first_line))
+        return self.process(self.front.push_frames(batch))
 
     def push_fixes(self, fixes: Fixes) -> list[dict]:
-        return self._process(self.front.push_fixes(fixes))
+        return self.process(self.front.push_fixes(fixes))
 
     def close(self) -> list[dict]:
-        return self._process(self.front.close())
+        return self.process(self.front.close())
 
-    def _process(self, segments: list[Segment]) -> list[dict]:
+    def process(self, segments: list[Segment]) -> list[dict]:
+        """The closed segments' messages (a segment before any fix cannot be placed)."""
         out = []
         for seg in segments:
             if self.front.projection is None:

@@ -1,27 +1,30 @@
-"""The offline source: a trip's files fed through the pipeline in the order a live bus
-would have delivered them (radar frames and GPS fixes interleaved by receive time)."""
+"""The offline source: a trip's two logs merged into the order a live bus and receiver
+would have delivered them (by host receive time), and run through the same driver as the
+live daemon (agent.car.driver): the NMEA lines go to its parser with their receive times
+as a serial reader hands them over."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from agent.car.can_frames import FrameBatch
-from agent.car.gps.fixes import Fixes
+from agent.car.driver import Driver
+from agent.car.driver import fixes_time_key as fixes_time_key  # the lab's live-load bench
+from agent.car.gps.nmea import host_time
 from agent.car.io.canlog import read_can_log
-from agent.car.io.nmealog import read_nmea_log
+from agent.car.io.nmealog import iter_nmea_lines
 from agent.car.pipeline import Pipeline
+from agent.car.points import Segment
 from agent.car.trip import TripFiles
 from agent.model.errors import InputError, SkipCounter
 from agent.model.stallmap import load_stall_map
 from agent.model.vehicle import VehicleConfig, load_vehicle
 
-# Fixes are pushed this far ahead of the radar frames: a detection needs the fix after it
-# to be interpolated, and in a live stream that fix arrives within ~0.1 s.
-GPS_LEAD_S = 1.0
-# A frame received further than this from every GPS fix of the trip has a broken time (no
+# A frame received further than this from every line of the NMEA log has a broken time (no
 # cold start takes ten minutes): it cannot be placed, and is left out.
 RADAR_FAR_S = 600.0
 R_RADAR_FAR = "radar: frame time far from every GPS fix"
@@ -50,12 +53,12 @@ def replay_trip(
     fast_can: bool = True,
     seq_source: Callable[[], int] | None = None,
 ) -> ReplayResult:
-    """``seq_source``: where each message's seq comes from (a durable
+    """``emit``: where each message goes as it is made (the replay command's file sink).
+    ``seq_source``: where each message's seq comes from (a durable
     agent.model.state.SeqCounter for signed replays); by default seq counts from ``seq_start``."""
     skips = SkipCounter()
     vehicle = vehicle or load_vehicle(trip.vehicle)
     stall_map = load_stall_map(trip.map, skips) if trip.map is not None else None
-    fixes = read_nmea_log(trip.gps, skips)
     pipe = Pipeline(
         vehicle,
         stall_map,
@@ -65,6 +68,7 @@ def replay_trip(
         seq_start=seq_start,
         seq_source=seq_source,
     )
+    driver = Driver(pipe.front)
     messages: list[dict] = []
     seen_ids: set[int] = set()
     counts = {"frames": 0, "radar": 0}
@@ -81,19 +85,16 @@ def replay_trip(
             yield batch
 
     batches = checked(read_can_log(trip.radar, skips, fast=fast_can))
-    for kind, item in interleave(batches, fixes, skips, progress):
-        if kind == "fixes":
-            messages.extend(pipe.push_fixes(item))
-        else:
-            messages.extend(pipe.push_frames(item))
+    for event in trip_events(batches, trip.gps, skips, progress):
+        messages.extend(pipe.process(drive(driver, event)))
     if counts["frames"] == 0:
         raise no_frames_error(trip.radar, skips)
     if counts["radar"] == 0:
         raise not_radar_error(trip.radar, counts["frames"], seen_ids, vehicle, pipe.front.profile)
-    messages.extend(pipe.close())
+    messages.extend(pipe.process(driver.close()))
     front = pipe.front
     skips.merge(front.stats.skips)
-    duration = float(fixes.t_utc[-1] - fixes.t_utc[0]) if len(fixes) > 1 else 0.0
+    span = driver.fix_span_utc
     return ReplayResult(
         messages=messages,
         skips=skips,
@@ -101,75 +102,92 @@ def replay_trip(
         detections=front.stats.detections,
         projected=front.stats.projected,
         fixes=front.stats.fixes,
-        duration_s=duration,
+        duration_s=float(span[1] - span[0]) if span is not None else 0.0,
         pipeline=pipe,
     )
 
 
-def interleave(
-    batches: Iterable[FrameBatch],
-    fixes: Fixes,
-    skips: SkipCounter | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> Iterator[tuple[str, FrameBatch | Fixes]]:
-    """("frames", batch) and ("fixes", fixes) items in the order a live bus and receiver
-    would have delivered them: the fixes up to GPS_LEAD_S ahead of the frames, the frames
-    in slices of about a second, the rest of the fixes at the end. Frames far from every
-    fix are left out (counted in ``skips``). ``progress`` is told the frames read so far
-    after each log batch."""
-    skips = skips if skips is not None else SkipCounter()
-    key = fixes_time_key(fixes) if len(fixes) else None
-    if key is not None and np.any(np.diff(key) < 0):
-        order = np.argsort(key, kind="stable")
-        fixes, key = fixes.take(order), key[order]
-    pushed = 0
+@dataclass(frozen=True)
+class Event:
+    """What a live source would have handed over at receive time ``t``: frames, or NMEA
+    lines (``first_line`` numbers them in the log, for skip reports)."""
 
-    def fixes_until(t: float) -> Fixes | None:
-        nonlocal pushed
-        if key is None:
-            return None
-        end = int(np.searchsorted(key, t, side="right"))
-        if end <= pushed:
-            return None
-        part = fixes.take(slice(pushed, end))
-        pushed = end
-        return part
+    kind: str  # "frames" | "nmea"
+    t: float
+    frames: FrameBatch | None = None
+    lines: list[str] | None = None
+    first_line: int = 1
+    where: str = ""
+
+
+def drive(driver: Driver, event: Event) -> list[Segment]:
+    """Hands one event to the driver, as the daemon hands over its readers' batches."""
+    if event.kind == "frames":
+        return driver.frames(event.frames, event.t)
+    return driver.nmea(event.lines, event.t, event.where, event.first_line)
+
+
+def trip_events(
+    batches: Iterable[FrameBatch],
+    gps: str | Path,
+    skips: SkipCounter,
+    progress: Callable[[int], None] | None = None,
+) -> Iterator[Event]:
+    """The radar log's frames and the NMEA log's lines merged by receive time (a line goes
+    ahead of the frames received at its time or later). A line without a host prefix is
+    taken as received with the line before it (the first ones: before everything). Frames
+    far from every line are left out (counted in ``skips``). ``progress`` is told the
+    frames read so far after each log batch."""
+    where = str(gps)
+    lines = list(iter_nmea_lines(gps, skips))
+    stamped = np.array([host_time(x) for x in lines], float)
+    # Receive order: a line stamped before the one ahead of it arrived with that one.
+    at = np.fmax.accumulate(np.where(np.isnan(stamped), -np.inf, stamped)) if lines else stamped
+    key = np.sort(stamped[np.isfinite(stamped)])
+    i = 0  # the next line to hand over
+
+    def lines_until(t: float) -> Iterator[Event]:
+        """The lines received by ``t`` (before it, or at it), one event per receive time."""
+        nonlocal i
+        end = int(np.searchsorted(at, t, side="right"))
+        while i < end:
+            j = int(np.searchsorted(at, at[i], side="right"))
+            yield Event("nmea", float(at[j - 1]), lines=lines[i:j], first_line=i + 1, where=where)
+            i = j
 
     frames = 0
     for batch in batches:
         n_read = len(batch)
-        if key is not None:
-            batch = _near_the_fixes(batch, key, skips)
+        if key.size:
+            batch = _near_the_gps(batch, key, skips)
         if len(batch):
-            # Within a big batch the frames are pushed in slices of about a second, so
-            # that the pipeline sees the same interleaving as a live bus. (Where the
-            # second changes, not an array of every second from the first frame to the
-            # last: that one would be as long as the timestamps say, not as the log is.)
-            sec = np.floor(batch.t - batch.t[0])
-            edges = np.concatenate([np.flatnonzero(np.diff(sec) != 0) + 1, [len(batch)]])
+            t_run = np.maximum.accumulate(batch.t)
+            # Where each line waiting falls among the frames: it goes before the first
+            # frame received at its time or later.
+            base = i
+            cut = np.searchsorted(t_run, at[base:], side="left")
             start = 0
-            for end in edges:
-                if end <= start:
-                    continue
-                part = batch.take(slice(start, int(end)))
-                f = fixes_until(float(part.t[-1]) + GPS_LEAD_S)
-                if f is not None:
-                    yield "fixes", f
-                yield "frames", part
-                start = int(end)
+            while i < len(lines) and cut[i - base] < len(batch):
+                pos = int(cut[i - base])
+                if pos > start:
+                    yield Event(
+                        "frames", float(t_run[pos - 1]), frames=batch.take(slice(start, pos))
+                    )
+                    start = pos
+                yield from lines_until(float(at[i]))
+            if start < len(batch):
+                yield Event("frames", float(t_run[-1]), frames=batch.take(slice(start, None)))
         frames += n_read
         if progress is not None:
             progress(frames)
-    f = fixes_until(np.inf)
-    if f is not None:
-        yield "fixes", f
+    yield from lines_until(np.inf)
 
 
-def _near_the_fixes(batch, key: np.ndarray, skips: SkipCounter):
-    """The frames whose receive time lies within RADAR_FAR_S of some GPS fix's (the fixes'
-    ``key``, sorted). A frame far from every fix cannot be placed, and in the file's order
-    it would make the replay push every fix up to its time at once (a timestamp with an
-    extra digit: all of them), leaving none for the frames after it: counted, left out."""
+def _near_the_gps(batch: FrameBatch, key: np.ndarray, skips: SkipCounter) -> FrameBatch:
+    """The frames whose receive time lies within RADAR_FAR_S of some NMEA line's (``key``,
+    sorted). A frame far from every line cannot be placed, and in receive order it would
+    make the replay hand over every line up to its time at once (a timestamp with an extra
+    digit: all of them), leaving none for the frames after it: counted, left out."""
     i = np.searchsorted(key, batch.t)
     lo = key[np.clip(i - 1, 0, key.size - 1)]
     hi = key[np.clip(i, 0, key.size - 1)]
@@ -179,11 +197,6 @@ def _near_the_fixes(batch, key: np.ndarray, skips: SkipCounter):
         return batch
     skips.skip(R_RADAR_FAR, n=int((~near).sum()))
     return batch.take(near)
-
-
-def fixes_time_key(fixes: Fixes) -> np.ndarray:
-    """Receive-time order of fixes (host time, else the fix's UTC time)."""
-    return np.where(np.isnan(fixes.t_host), fixes.t_utc, fixes.t_host)
 
 
 def no_frames_error(path, skips: SkipCounter) -> InputError:

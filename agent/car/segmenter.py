@@ -34,6 +34,9 @@ import numpy as np
 from agent.car.points import Poses, ProjectedPoints, Segment
 from agent.model.errors import SkipCounter
 
+# No fix for this long is a GPS outage: the car may be anywhere when the fixes come back,
+# so the open segment ends (here on the GPS clock; agent.car.driver cuts on the host clock).
+GPS_LOSS_S = 3.0
 R_POSITION_JUMP = "gps: position jump (segment cut)"
 R_TIME_FORWARD = "gps: time jumped forward (segment cut)"
 
@@ -42,7 +45,7 @@ R_TIME_FORWARD = "gps: time jumped forward (segment cut)"
 class SegmenterParams:
     max_turn_deg: float = 90.0
     settle_m: float = 10.0
-    max_gap_s: float = 3.0
+    max_gap_s: float = GPS_LOSS_S
     max_length_m: float = 600.0
     max_duration_s: float = 300.0
     # A step between poses longer than a car can drive in the time (250 km/h, plus the

@@ -68,13 +68,12 @@ def run(args: argparse.Namespace) -> int:
     inspector = LogInspector(setup, DetectParams().filters.max_ground_speed_mps)
     skips = SkipCounter()
     batches = read_can_log(log, skips, fast=True)
-    fixes = None
     if gps_file is not None and vehicle is not None:
-        from agent.car.io.nmealog import read_nmea_log
+        from agent.car.driver import Driver
         from agent.car.pipeline import FrontEnd
 
-        fixes = read_nmea_log(gps_file, skips)
         front = FrontEnd(vehicle)
+        driver = Driver(front)
     channel_of = {s.id: s.channel for s in vehicle.sensors} if vehicle is not None else {}
     out = sys.stdout
 
@@ -83,18 +82,16 @@ def run(args: argparse.Namespace) -> int:
             out.write("".join(json.dumps(r) + "\n" for r in detection_records(det, channel_of)))
 
     if front is not None:
-        from agent.car.replay import interleave
+        from agent.car.replay import drive, trip_events
 
-        for kind, item in interleave(batches, fixes):
-            if kind == "fixes":
-                segments = front.push_fixes(item)
-            else:
-                dump(inspector.push(item))
-                segments = front.push_frames(item)
-            for seg in segments:
+        for event in trip_events(batches, gps_file, skips):
+            if event.kind == "frames":
+                dump(inspector.push(event.frames))
+            for seg in drive(driver, event):
                 inspector.add_points(seg.points)
-        for seg in front.close():
+        for seg in driver.close():
             inspector.add_points(seg.points)
+        skips.merge(front.nmea.skips)  # as read: the NMEA log's damaged lines
     else:
         for batch in batches:
             dump(inspector.push(batch))

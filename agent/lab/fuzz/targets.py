@@ -586,13 +586,16 @@ def check_pipeline(data) -> None:
     radars = _CAR["radars"]
     with mock.patch("agent.car.pipeline.load_radars", lambda cfg, sensors: radars):
         pipe = Pipeline(_vehicle(), _stall_map())
+    from agent.car.driver import Driver
+
+    driver = Driver(pipe.front)
     msgs = []
     half = len(gps_lines) // 2
-    msgs += pipe.push_nmea([g.decode("utf-8", "replace") for g in gps_lines[:half]])
+    msgs += pipe.process(driver.nmea([g.decode("utf-8", "replace") for g in gps_lines[:half]]))
     for b in batches:
-        msgs += pipe.push_frames(b)
-    msgs += pipe.push_nmea([g.decode("utf-8", "replace") for g in gps_lines[half:]])
-    msgs += pipe.close()
+        msgs += pipe.process(driver.frames(b))
+    msgs += pipe.process(driver.nmea([g.decode("utf-8", "replace") for g in gps_lines[half:]]))
+    msgs += pipe.process(driver.close())
     for m in msgs:
         why = validate_message(m)
         expect(why is None, f"the car emitted a message the fusion refuses: {why}")
