@@ -1,4 +1,4 @@
-"""Datagram, stdout and fan-out sinks, with real sockets on loopback only."""
+"""Datagram, stdout, file and fan-out sinks, with real sockets on loopback only."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from agent.car.sinks.datagram import (
     UnixDatagramSink,
     open_datagram_sink,
 )
+from agent.car.sinks.file import FileSink
 from agent.car.sinks.spool import SpoolSink, read_spool
 from agent.car.sinks.stdout import StdoutSink
 from agent.model.errors import InputError
@@ -358,3 +359,28 @@ def test_bad_sink_config_is_an_input_error(cfg, tmp_path):
     assert str(e.value).startswith("/etc/parkagent/agent.toml:")
     # A failed build leaves no lock behind: a corrected config can take the spool.
     sinks_from_config({"spool_dir": "spool"}, tmp_path).close()
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "jsonl"])
+def test_file_sink_writes_whole_messages_and_leaves_the_stream_open(fmt):
+    from agent.model.messages import iter_messages
+
+    class Stream(io.BytesIO):
+        flushes = 0
+
+        def flush(self):
+            self.flushes += 1
+
+    stream = Stream()
+    sink = FileSink(stream, fmt)
+    assert isinstance(sink, Sink)
+    msgs = [{"seq": i, "stalls": [{"id": f"P-{i}", "p_occupied": 0.5}]} for i in range(3)]
+    for i, m in enumerate(msgs):
+        sink.write(m)
+        assert stream.flushes == i + 1  # each message is out before the next is made
+    sink.close()
+    assert not stream.closed  # the caller's (an atomic output file, stdout)
+    assert list(iter_messages(stream.getvalue())) == msgs
+    assert sink.stats() == {"written": 3, "errors": {}}
+    with pytest.raises(ValueError, match="unknown message format"):
+        FileSink(stream, "xml")

@@ -114,10 +114,10 @@ class Signing:
 
 def run(args: argparse.Namespace) -> int:
     from agent.car.replay import replay_trip
+    from agent.car.sinks.file import FileSink
     from agent.car.trip import find_trip
     from agent.cli.progress import replay_progress
     from agent.model.atomic import atomic_output
-    from agent.model.messages import MessageWriter
     from agent.model.vehicle import load_vehicle
 
     trips = [Path(t) for t in args.trips]
@@ -162,11 +162,12 @@ def run(args: argparse.Namespace) -> int:
                     out_path = Path("out") / f"{files.name}.{args.format}"
                     stream = trip_stack.enter_context(_open_out(out_path, atomic_output))
                     path = str(out_path)
-                writer = MessageWriter(stream, args.format)
+                sink = FileSink(stream, args.format)
                 print(f"trip {files.name} ({trip_dir})", file=report)
 
-                def emit(msg: dict, writer=writer, sign=sign) -> None:
-                    writer.write(sign(msg) if sign is not None else msg)
+                def emit(msg: dict, sink=sink, sign=sign) -> None:
+                    # Signed before the sink sees it, as the daemon does.
+                    sink.write(sign(msg) if sign is not None else msg)
                     if not args.quiet:
                         print(summarize_message(msg), file=report, flush=True)
 
@@ -179,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
                     seq_source=seq_source,
                     progress=replay_progress(files),
                 )
+                sink.close()
                 elapsed = time.perf_counter() - t0
             seq += len(result.messages)
             speed = result.duration_s / elapsed if elapsed > 0 else float("inf")

@@ -1,4 +1,5 @@
-"""Where occupancy messages go: the durable spool, datagram targets, stdout.
+"""Where occupancy messages go: the durable spool, datagram targets, stdout, and the file a
+replay writes (agent.car.sinks.file).
 
 Every sink has the same three methods (``Sink``). ``MultiSink`` fans one message out to
 several, spool first: a message is on disk (fsync'ed) before any copy leaves the vehicle,
