@@ -16,9 +16,9 @@ What one writes first, with the libraries the seed paper's approach suggests:
 
 Everything in between is the agent's own, so that segmenting and matching mean the same:
 the decoded detections go into the agent's FrontEnd in place of its vectorised decoder (the
-front end's ``decoder`` is handed a per-frame one), the pynmea2 fixes into its
-``push_fixes``, and the segments through the agent's SegmentProcessor, a second of frames at
-a time as the agent's replay feeds them. What differs is how frames and sentences are read
+front end's ``decoder`` is handed a per-frame one), the pynmea2 fixes into the agent's
+driver (agent.car.driver, which schedules them as it does the agent's), and the segments
+through the agent's SegmentProcessor. What differs is how frames and sentences are read
 and decoded and the two statistical steps: what issue 4 compares.
 
 The baseline can be capped: ``max_wall_s`` stops reading once that much processing (CPU)
@@ -41,7 +41,6 @@ from agent.car.radar.detections import DYNPROP_UNKNOWN, Detections
 from agent.car.trip import TripFiles
 from agent.model.errors import SkipCounter
 
-GPS_LEAD_S = 1.0  # as agent.car.replay: fixes are pushed this far ahead of the frames
 _PREFIX = re.compile(r"\s*\(\s*(\d+(?:\.\d*)?)\s*\)\s*")
 _KIND_STATUS, _KIND_GENERAL, _KIND_QUALITY = 0, 1, 2
 _GENERAL = (
@@ -308,6 +307,7 @@ def replay_baseline(
     """The baseline's replay of a trip; ``max_wall_s`` caps its CPU time (checked every
     second of driving), ``max_trip_s`` the driving it reads (from the first frame)."""
     from agent.car.can_frames import FrameBatch
+    from agent.car.driver import Driver
     from agent.car.pipeline import Pipeline
     from agent.model.stallmap import load_stall_map
     from agent.model.vehicle import load_vehicle
@@ -322,13 +322,15 @@ def replay_baseline(
     pipe = Pipeline(vehicle, stall_map, detect_params=baseline_params(), mean_shift=ms)
     # The agent's front end, with the per-frame decoder in place of its own.
     pipe.front.decoder = FrameDecoder(pipe.front.profile)
+    driver = Driver(pipe.front)
     fix_rows = iter_fixes(trip.gps)
     pending: list[tuple] = []  # one fix read ahead
     first_fix: list[float] = []
     last_fix = [np.nan]
     exhausted = [False]
 
-    def push_fixes_until(t: float) -> None:
+    def fixes_until(t: float) -> None:
+        """Hands the driver the fixes received up to ``t``, as a receiver would have."""
         rows = []
         while not exhausted[0]:
             if not pending:
@@ -346,7 +348,8 @@ def replay_baseline(
             if not first_fix:
                 first_fix.append(rows[0][0])
             last_fix[0] = rows[-1][0]
-            messages.extend(pipe.push_fixes(_fixes(rows)))
+            key = rows[-1][1] if np.isfinite(rows[-1][1]) else rows[-1][0]
+            messages.extend(pipe.process(driver.fixes(_fixes(rows), now=min(key, t))))
 
     capped = False
     frames: list[tuple] = []
@@ -358,8 +361,8 @@ def replay_baseline(
         if max_trip_s is not None and t - t_first > max_trip_s:
             capped = True
         if t >= slice_end or capped:
-            push_fixes_until(frames[-1][0] + GPS_LEAD_S)
-            messages.extend(pipe.push_frames(_batch(FrameBatch, frames)))
+            fixes_until(frames[-1][0])
+            messages.extend(pipe.process(driver.frames(_batch(FrameBatch, frames))))
             frames = []
             slice_end = t + 1.0
             if capped or (max_wall_s is not None and time.process_time() - c_start > max_wall_s):
@@ -367,11 +370,11 @@ def replay_baseline(
                 break
         frames.append((t, cid, data))
     if frames and not capped:
-        push_fixes_until(frames[-1][0] + GPS_LEAD_S)
-        messages.extend(pipe.push_frames(_batch(FrameBatch, frames)))
+        fixes_until(frames[-1][0])
+        messages.extend(pipe.process(driver.frames(_batch(FrameBatch, frames))))
     if not capped:
-        push_fixes_until(np.inf)
-    messages.extend(pipe.close())
+        fixes_until(np.inf)
+    messages.extend(pipe.process(driver.close()))
     elapsed = time.process_time() - c_start
     wall = time.perf_counter() - t_start
     front = pipe.front
