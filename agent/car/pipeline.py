@@ -345,7 +345,8 @@ class SegmentProcessor:
 
 
 class Pipeline:
-    """FrontEnd and SegmentProcessor run inline: sources push, messages come out."""
+    """FrontEnd and SegmentProcessor run inline: the driver (agent.car.driver) feeds the
+    front end, and the segments it hands back become messages here."""
 
     def __init__(
         self,
@@ -371,15 +372,6 @@ class Pipeline:
         self.emit = emit
         self.keep_results = keep_results
         self.results: list[tuple[Segment, object, dict]] = []
-
-    def push_frames(self, batch: FrameBatch) -> list[dict]:
-        return self.process(self.front.push_frames(batch))
-
-    def push_fixes(self, fixes: Fixes) -> list[dict]:
-        return self.process(self.front.push_fixes(fixes))
-
-    def close(self) -> list[dict]:
-        return self.process(self.front.close())
 
     def process(self, segments: list[Segment]) -> list[dict]:
         """The closed segments' messages (a segment before any fix cannot be placed)."""
