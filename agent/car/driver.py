@@ -130,7 +130,7 @@ class Driver:
                 self._t0 = float(batch.t[0])
             self._frames.append(batch)
             self._newest_frame_t = max(self._newest_frame_t, t_max)
-            self._newest_step = math.floor(float(batch.t[-1]) - self._t0)
+            self._newest_step = self._step(float(batch.t[-1]))
             if self._frames_since is None:
                 self._frames_since = float(batch.t[0])
         else:
@@ -227,6 +227,9 @@ class Driver:
         ref = self._last_fix_t if self._last_fix_t is not None else self._frames_since
         return ref is not None and self._now - ref - self._credit > self.gps_loss_s
 
+    def _step(self, t: float) -> int:
+        return math.floor((t - self._t0) / STEP_S)
+
     def _radar_idle(self) -> bool:
         return self._now - self._newest_frame_t >= RADAR_IDLE_S
 
@@ -236,14 +239,14 @@ class Driver:
         out: list[Segment] = []
         while self._frames:
             first = self._frames[0]
-            first_step = math.floor(float(first.t[0]) - self._t0)
+            first_step = self._step(float(first.t[0]))
             if not free and self._heard <= float(first.t[0]) + GPS_LEAD_S:
                 break  # not even the first frame's GPS is in yet
             idle = self._radar_idle()
             if not (free or idle) and self._newest_step == first_step:
                 break  # the step is still being received
             held = FrameBatch.concat(self._frames) if len(self._frames) > 1 else first
-            step = np.floor(held.t - self._t0)
+            step = np.floor((held.t - self._t0) / STEP_S)
             change = np.flatnonzero(step[1:] != step[:-1])
             end = int(change[0]) + 1 if change.size else len(held)
             if end == len(held) and not (free or idle):
