@@ -13,8 +13,9 @@ Threads, and why:
 
 Rules on top of the driver's:
 - Memory is bounded: the inbox holds at most ``INBOX_BATCHES`` batches, the worker queue
-  ``WORK_SEGMENTS`` segments (the segmenter caps a segment at 600 m / 300 s), and the pose
-  track, clock window and decoder keep only a few seconds.
+  ``WORK_SEGMENTS`` segments (the segmenter caps a segment at 600 m / 300 s), the driver
+  holds a second or two of frames (until the GPS is a second ahead of them, or lost), and
+  the pose track, clock window and decoder keep only a few seconds.
 - Catching up: each turn of the main loop takes everything waiting in the inbox and pushes
   it as one NMEA push and one frame batch, so a front end that fell behind does bigger,
   not more, pushes; the driver's clock is then the inputs' own receive times (the wall
