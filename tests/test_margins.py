@@ -156,3 +156,22 @@ def test_the_estimators_own_fit_when_asked():
         plain = margins.svm_gap(a, b, np.array([1.0, 0.0]), 1.0, 300, 0.0, fast_fit=False)
     assert plain.method == fast.method == "svm"
     assert plain.length_m == pytest.approx(fast.length_m, abs=1e-9)
+
+
+def test_the_detection_imports_scikit_learn_only_at_the_first_fit():
+    # scikit-learn (with scipy.stats, joblib...) is most of a replay's start-up (issue 14)
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "import agent.car.replay, agent.car.detect.occupancy\n"
+        "from agent.car.detect import margins\n"
+        "print('sklearn' in sys.modules)\n"
+        "rng = np.random.default_rng(1)\n"
+        "a, b = rng.normal([-2, 0], 0.3, (40, 2)), rng.normal([2, 0], 0.3, (40, 2))\n"
+        "margins.svm_gap(a, b, np.array([1.0, 0.0]))\n"
+        "print('sklearn' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True"]

@@ -31,17 +31,26 @@ the KKT conditions on the rest would shorten a solve that is not where the time 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
-from sklearn.svm import SVC, NuSVC
 
 from agent.car.detect.grouped import percentile_sorted
 
-try:  # the binding scikit-learn's SVC.fit calls (see the module docstring)
-    from sklearn.svm import _libsvm
-except ImportError:  # pragma: no cover - a scikit-learn without it: the estimator's fit
-    _libsvm = None
+
+@functools.cache
+def _svm() -> tuple[ModuleType, ModuleType | None]:
+    """(sklearn.svm, its libsvm binding or None), imported at the first fit: scikit-learn
+    (scipy.stats, joblib...) is over half of a replay's start-up and only the gaps use it."""
+    import sklearn.svm
+
+    try:  # the binding scikit-learn's SVC.fit calls (see the module docstring)
+        from sklearn.svm import _libsvm
+    except ImportError:  # pragma: no cover - a scikit-learn without it: the estimator's fit
+        _libsvm = None
+    return sklearn.svm, _libsvm
 
 
 @dataclass(frozen=True)
@@ -101,9 +110,9 @@ def svm_gap(
     if nu > 0:
         # nu must leave both classes feasible: nu <= 2 min(n-, n+) / n
         nu_ok = min(nu, 0.95 * 2 * min(len(za), len(zb)) / len(X))
-        svm = NuSVC(kernel="linear", nu=nu_ok)
+        svm = _svm()[0].NuSVC(kernel="linear", nu=nu_ok)
     else:
-        svm = SVC(kernel="linear", C=c)
+        svm = _svm()[0].SVC(kernel="linear", C=c)
     w, b = _fit_linear(svm, X, y, fast_fit)
     wu = float(w[0])
     # A separator that does not cut across the row (its normal more than 60 degrees off
@@ -126,6 +135,7 @@ _FAST_OK: bool | None = None
 def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     """What ``svm.fit(X, y)`` computes for a two-class linear SVC/NuSVC, without its input
     validation: (coef_[0], intercept_[0]). X: float64 (n, 2), y: -1/+1."""
+    sk_svm, _libsvm = _svm()
     X = np.ascontiguousarray(X, dtype=np.float64)
     if not np.isfinite(X).all() or np.unique(y).size != 2:
         raise ValueError("not a clean two-class problem")  # fit() raises its own error
@@ -137,7 +147,7 @@ def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     support, sv, _, dual, intercept, _, _, status, _ = _libsvm.fit(
         X,
         y_enc,
-        svm_type=1 if isinstance(svm, NuSVC) else 0,  # LIBSVM_IMPL: c_svc 0, nu_svc 1
+        svm_type=1 if isinstance(svm, sk_svm.NuSVC) else 0,  # LIBSVM_IMPL: c_svc 0, nu_svc 1
         sample_weight=np.empty(0),
         class_weight=np.ones(2),  # compute_class_weight(None, ...)
         kernel="linear",
@@ -165,7 +175,7 @@ def _fit_linear(svm, X: np.ndarray, y: np.ndarray, fast: bool = True) -> tuple[n
     """(w, b) of the linear SVM ``svm`` fitted to (X, y): ``svm.fit``'s answer, fast."""
     global _FAST_OK
     w = None
-    if fast and _libsvm is not None and _FAST_OK is not False:
+    if fast and _svm()[1] is not None and _FAST_OK is not False:
         try:
             w, b = _libsvm_fit(svm, X, y)
         except (TypeError, ValueError, AttributeError):
