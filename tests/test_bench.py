@@ -51,6 +51,7 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         "(d) Live latency",
         "(e) The",
         "(f) Other radars",
+        "(g) Where a replay",
     )
     for head in heads:
         assert head in out
@@ -215,3 +216,28 @@ def test_child_env_unsets_openblas_vars_only_for_children(monkeypatch):
     assert env["OMP_NUM_THREADS"] == env["OPENBLAS_NUM_THREADS"] == "1"
     kept = ChildSettings(cpu=None).env()
     assert kept["OPENBLAS_CORETYPE"] == "Prescott"
+
+
+def test_stage_table_times_every_stage_beside_the_baseline(tmp_path, capsys):
+    from agent.car.detect.stages import STAGES
+
+    code = main(["bench", "--quick", "--only", "stages", "--work", str(tmp_path / "work")])
+    out = capsys.readouterr().out
+    assert code in (0, 1), out
+    assert "(g) Where a replay's time goes" in out
+    lines = out.splitlines()
+    heads = [i for i, ln in enumerate(lines) if ln.strip().startswith(("lot (", "dense ("))]
+    assert len(heads) == 2, out
+    names = ["setup", "read", "decode", "nmea", "map", "project", "segment"]
+    names += [s.__name__ for s in STAGES] + ["message", "other", "total"]
+    for h in heads:
+        table = {ln.split()[0]: ln.split()[1:] for ln in lines[h + 2 : h + 3 + len(names)]}
+        assert set(names) <= set(table), (names, table)
+    # within one run: scikit-learn's mean-shift is far slower per point than ours (the
+    # baseline's cluster row), and its per-frame decoding slower than our vectorised one
+    lot = {ln.split()[0]: ln.split()[1:] for ln in lines[heads[0] + 2 : heads[0] + 3 + len(names)]}
+    assert float(lot["cluster"][-1].rstrip("x")) > 10.0, lot["cluster"]
+    assert float(lot["decode"][-1].rstrip("x")) > 1.0, lot["decode"]
+    for target in ("replay >= 300x real time, dense", "decoding >= 300,000", "NMEA parsing"):
+        got = [ln for ln in lines if target in ln]
+        assert len(got) == 2 and all(g.split()[0] in ("PASS", "FAIL") for g in got), target

@@ -45,7 +45,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--only",
         action="append",
-        choices=("clustering", "replay", "memory", "latency", "mapquery", "radars"),
+        choices=("clustering", "replay", "memory", "latency", "mapquery", "radars", "stages"),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=run)

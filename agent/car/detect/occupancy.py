@@ -10,6 +10,8 @@ and pose after clustering, so the map is the absolute reference, not a biased GP
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from agent.car.detect.context import (
     Cluster,
     Gap,
@@ -35,10 +37,15 @@ def detect_segment(
     params: DetectParams | None = None,
     priors: SegmentPriors | None = None,
     mean_shift: MeanShift | None = None,
+    on_stage: Callable[[str, float], None] | None = None,
+    clock: Callable[[], float] | None = None,
 ) -> SegmentResult:
     """The segment's judgements, gaps and clusters. ``priors``: what earlier segments
     left (agent.car.detect.memory); ``mean_shift``: the clustering to run (default: ours,
-    agent.car.detect.meanshift)."""
+    agent.car.detect.meanshift). ``on_stage``: told each stage's name and the ``clock``'s
+    difference across it (both or neither; the detection itself knows no clock)."""
+    if (on_stage is None) != (clock is None):
+        raise ValueError("on_stage and clock go together")
     ctx = SegmentContext(
         segment.points,
         segment.poses,
@@ -52,6 +59,14 @@ def detect_segment(
     if len(segment.poses) < 2:
         ctx.diag["skipped"] = "fewer than two poses"
         return SegmentResult(diagnostics=ctx.diag)
-    for stage in STAGES:
-        stage(ctx)
+    if on_stage is None:
+        for stage in STAGES:
+            stage(ctx)
+    else:
+        t = clock()
+        for stage in STAGES:
+            stage(ctx)
+            t_next = clock()
+            on_stage(stage.__name__, t_next - t)
+            t = t_next
     return SegmentResult(ctx.stalls_out, ctx.gaps_out, ctx.clusters, ctx.diag)

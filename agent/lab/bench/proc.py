@@ -47,6 +47,7 @@ TASKS = {
     "baseline": "agent.lab.bench.baseline:child",
     "latency": "agent.lab.bench.latency:child",
     "mapquery": "agent.lab.bench.mapquery:child",
+    "stages": "agent.lab.bench.stage_times:child",
 }
 _REPO = Path(__file__).resolve().parents[3]
 

@@ -20,11 +20,29 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.lab.bench import clustering, latency, mapquery, memory, radars, replay_speed
+from agent.lab.bench import (
+    clustering,
+    latency,
+    mapquery,
+    memory,
+    radars,
+    replay_speed,
+    stage_times,
+)
 from agent.lab.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy
-from agent.lab.bench.trips import SimSpec, default_work_dir, shipped_trips, simulated_trip
+from agent.lab.bench.trips import (
+    SimSpec,
+    default_work_dir,
+    dense_trip,
+    shipped_trips,
+    simulated_trip,
+)
 
-SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars")
+SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars", "stages")
+# issue 14's targets, on the dense trip (section g)
+TARGET_DENSE_X = 300.0
+TARGET_DECODE_FPS = 300_000.0
+TARGET_NMEA_LPS = 100_000.0
 
 
 @dataclass
@@ -454,6 +472,102 @@ def section_radars(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> No
     )
 
 
+# -- (g) ------------------------------------------------------------------------------------
+
+
+def section_stages(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
+    dense_s = 120.0 if cfg.quick else 1200.0
+    rep.line()
+    rep.line(
+        "(g) Where a replay's time goes (issue 14): CPU ms per stage, per segment and per "
+        "1,000 points, the agent beside the baseline, one child each on one core"
+    )
+    rep.line(
+        f"    trips: the shipped lot, and a dense one: the long scene for {dense_s / 60:g} min "
+        f"with its map padded to {dense_trip.__defaults__[1]:,} stalls it never passes"
+        + (" (--quick: 2 min)" if cfg.quick else "")
+    )
+    cap = 15.0 if cfg.quick else None
+    rep.line(
+        f"    the baseline capped at {cfg.limit_s:g} s CPU"
+        + (f" and {cap:g} s of driving" if cap else "")
+        + "; 'other': what no timer covers (interleaving, clock sync)"
+    )
+    shipped = {p.name: p for p in shipped_trips()}
+    trips = [(f"lot ({'shipped'})", shipped["lot"])] if "lot" in shipped else []
+    trips.append(("dense (simulated)", dense_trip(cfg.work_dir, dense_s)))
+    for label, path in trips:
+        o = stage_times.run(path, settings)
+        b = stage_times.run(path, settings, baseline=True, max_wall_s=cfg.limit_s, max_trip_s=cap)
+        _stage_table(rep, label, o, b)
+        if label.startswith("dense"):
+            _stage_targets(rep, o)
+
+
+def _stage_table(rep: Report, label: str, o: dict, b: dict) -> None:
+    def per(r: dict, name: str) -> tuple[float | None, float | None]:
+        v = r["stages_s"].get(name)
+        if v is None:
+            return None, None
+        seg = v / r["segments"] * 1e3 if r["segments"] else None
+        kpt = v / r["points"] * 1e6 if r["points"] else None
+        return seg, kpt
+
+    def ms(x: float | None) -> str:
+        return "-" if x is None else (f"{x:,.1f}" if x < 100 else f"{x:,.0f}")
+
+    speed = o["covered_s"] / o["total_s"] if o["total_s"] > 0 else None
+    rep.line(
+        f"    {label}: {o['segments']} segments, {o['points']:,} points, {o['frames']:,} "
+        f"frames, {o['nmea_lines']:,} NMEA lines; ours {_fmt_s(o['total_s'])} "
+        f"({_fmt_x(speed)} real time); baseline {_fmt_s(b['total_s'])} over "
+        f"{b['covered_s']:.0f} s of driving{' (capped)' if b['capped'] else ''}, "
+        f"{b['segments']} segments"
+    )
+    rep.line(
+        f"      {'stage':<14} {'ours/seg':>10} {'ours/1k pts':>12}  {'base/seg':>10} "
+        f"{'base/1k pts':>12}  {'base/ours':>9}"
+    )
+    for name in stage_times.rows(o):
+        os_, ok = per(o, name)
+        bs, bk = per(b, name)
+        ratio = bk / ok if bk is not None and ok else None
+        rep.line(
+            f"      {name:<14} {ms(os_):>10} {ms(ok):>12}  {ms(bs):>10} {ms(bk):>12}  "
+            f"{(f'{ratio:.1f}x' if ratio else '-'):>9}"
+        )
+    rep.line(
+        f"      {'total':<14} {ms(o['total_s'] / max(o['segments'], 1) * 1e3):>10} "
+        f"{ms(o['total_s'] / max(o['points'], 1) * 1e6):>12}  "
+        f"{ms(b['total_s'] / max(b['segments'], 1) * 1e3):>10} "
+        f"{ms(b['total_s'] / max(b['points'], 1) * 1e6):>12}"
+    )
+
+
+def _stage_targets(rep: Report, o: dict) -> None:
+    st = o["stages_s"]
+    speed = o["covered_s"] / o["total_s"] if o["total_s"] > 0 else 0.0
+    rep.target(
+        f"issue 14: replay >= {TARGET_DENSE_X:.0f}x real time, dense trip",
+        speed >= TARGET_DENSE_X,
+        f"{_fmt_x(speed)} ({o['covered_s']:.0f} s of driving in {_fmt_s(o['total_s'])} CPU)",
+    )
+    fps = o["frames"] / st["decode"] if st.get("decode") else 0.0
+    rep.target(
+        f"issue 14: radar decoding >= {TARGET_DECODE_FPS:,.0f} frames/s",
+        fps >= TARGET_DECODE_FPS,
+        f"{fps:,.0f} frames/s (reading the log: {o['frames'] / st['read']:,.0f} frames/s)"
+        if st.get("read")
+        else f"{fps:,.0f} frames/s",
+    )
+    lps = o["nmea_lines"] / st["nmea"] if st.get("nmea") else 0.0
+    rep.target(
+        f"issue 14: NMEA parsing >= {TARGET_NMEA_LPS:,.0f} lines/s",
+        lps >= TARGET_NMEA_LPS,
+        f"{lps:,.0f} lines/s (reading the file included)",
+    )
+
+
 # -- the run --------------------------------------------------------------------------------
 
 
@@ -546,6 +660,8 @@ def run_bench(cfg: BenchConfig, out: Callable[[str], None] = print) -> int:
         guarded("mapquery", section_mapquery, cfg, settings, rep)
     if "radars" in want:
         guarded("radars", section_radars, cfg, settings, rep)
+    if "stages" in want:
+        guarded("stages", section_stages, cfg, settings, rep)
     rep.line()
     rep.line(f"Summary ({time.monotonic() - t0:.0f} s):")
     for name, ok, detail in rep.verdicts:

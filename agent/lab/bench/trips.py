@@ -62,7 +62,9 @@ def shipped_trips() -> list[Path]:
 
 def _sources_hash() -> str:
     h = hashlib.sha256()
-    for p in sorted((_REPO / "agent" / "sim").glob("*.py")) + sorted((_REPO / "dbc").glob("*")):
+    for p in sorted((_REPO / "agent" / "lab" / "sim").glob("*.py")) + sorted(
+        (_REPO / "dbc").glob("*")
+    ):
         if p.is_file():
             h.update(p.name.encode())
             h.update(p.read_bytes())
@@ -91,4 +93,59 @@ def simulated_trip(spec: SimSpec, work_dir: Path) -> Path:
         raise RuntimeError(f"simulate {' '.join(spec.argv())}: {msg[-1] if msg else 'failed'}")
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
+    return out
+
+
+DENSE_MAP_STALLS = 20_000
+
+
+def dense_trip(work_dir: Path, duration_s: float = 1200.0, stalls: int = DENSE_MAP_STALLS) -> Path:
+    """Issue 14's dense trip: the long scene (street and lot laps, hedges, curbs, traffic)
+    driven for ``duration_s``, its map padded to ``stalls`` stalls with a town's worth of
+    mapped rows around it that the trip never passes (the map's index is what they load)."""
+    import json
+
+    base = simulated_trip(
+        SimSpec("long", seed=3, duration_s=duration_s, label=f"dense{duration_s:g}s"), work_dir
+    )
+    out = Path(work_dir) / f"{base.name}-map{stalls}"
+    if (out / "map.geojson").is_file():
+        return out
+    tmp = Path(work_dir) / (out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in base.iterdir():
+        if f.name != "map.geojson" and f.is_file():
+            os.link(f, tmp / f.name)
+    fc = json.loads((base / "map.geojson").read_text())
+    fc["features"] += _padding_stalls(fc["features"], stalls - len(fc["features"]))
+    (tmp / "map.geojson").write_text(json.dumps(fc))
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out
+
+
+def _padding_stalls(features: list[dict], n: int) -> list[dict]:
+    """``n`` perpendicular stalls (2.7 x 5.5 m) in rows of 50 on a grid 300 m to 3 km from
+    the mapped ones, double rows 20 m apart: mapped, never passed."""
+    import math
+
+    lon0 = min(c[0] for f in features for c in f["geometry"]["coordinates"][0])
+    lat0 = min(c[1] for f in features for c in f["geometry"]["coordinates"][0])
+    m_lat = 1.0 / 111_320.0  # degrees per metre
+    m_lon = m_lat / math.cos(math.radians(lat0))
+    out = []
+    for i in range(max(n, 0)):
+        row, k = divmod(i, 50)
+        x0 = k * 2.7 + (row % 20) * 150.0  # 20 rows of blocks eastwards...
+        y0 = -300.0 - (row // 20) * 20.0  # ...then the next band southwards
+        ring = [(x0, y0), (x0 + 2.7, y0), (x0 + 2.7, y0 + 5.5), (x0, y0 + 5.5), (x0, y0)]
+        coords = [[round(lon0 + x * m_lon, 9), round(lat0 + y * m_lat, 9)] for x, y in ring]
+        out.append(
+            {
+                "type": "Feature",
+                "properties": {"id": f"X-{i + 1:05d}", "kind": "perpendicular"},
+                "geometry": {"type": "Polygon", "coordinates": [coords]},
+            }
+        )
     return out
