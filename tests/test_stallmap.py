@@ -199,3 +199,44 @@ def test_to_utm_geometry():
     assert abs(m.axis_long[4] @ d) / np.hypot(*d) > 0.99
     x, y = proj.forward(LAT0 + 2.5 * M_LAT, LON0 + 1.3 * M_LON)
     assert np.hypot(m.centers_m[0, 0] - x, m.centers_m[0, 1] - y) < 0.02
+
+
+def _rings(rng, n_per_k: int = 300) -> list[np.ndarray]:
+    out = []
+    for k in (3, 4, 4, 5, 6, 9):
+        for _ in range(n_per_k):
+            c = rng.normal(size=2) * rng.uniform(1.0, 1e6)
+            ang = np.sort(rng.uniform(0.0, 2 * np.pi, k))
+            out.append(c + rng.uniform(0.5, 10.0) * np.column_stack([np.cos(ang), np.sin(ang)]))
+    out.append(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))  # degenerate: the corners' mean
+    return out
+
+
+def test_centroids_at_once_are_each_rings_own_floats():
+    from agent.model.stallmap import polygon_centroid, polygon_centroids
+
+    rings = _rings(np.random.default_rng(3))
+    ref = np.array([polygon_centroid(p) for p in rings])
+    assert np.array_equal(polygon_centroids(rings), ref)
+
+
+def test_to_utm_works_rectangles_out_for_the_stalls_taken_only():
+    from agent.model.stallmap import StallMapUtm
+
+    rng = np.random.default_rng(4)
+    lon0, lat0 = -83.7, 42.29
+    rings = [np.column_stack([lon0 + r[:, 0] * 1e-9, lat0 + r[:, 1] * 1e-9]) for r in _rings(rng)]
+    m = StallMap([f"S{i}" for i in range(len(rings))], ["perpendicular"] * len(rings), rings)
+    proj = UtmProjection.for_point(lat0, lon0)
+    polys = [np.column_stack(proj.forward(r[:, 1], r[:, 0])) for r in rings]
+    eager = StallMapUtm.from_polygons(list(m.ids), list(m.kinds), polys)
+    lazy = m.to_utm(proj)
+    assert all(np.array_equal(a, b) for a, b in zip(lazy.polygons_m, eager.polygons_m, strict=True))
+    assert np.array_equal(lazy.centers_m, eager.centers_m)
+    idx = np.array([5, 1, 5, 700])
+    part = lazy.take(idx)
+    assert int(lazy._done.sum()) == 3  # only the stalls taken
+    assert part.ids == [eager.ids[i] for i in idx]
+    for name in ("axis_long", "width_m", "length_m"):
+        assert np.array_equal(getattr(part, name), getattr(eager, name)[idx]), name
+        assert np.array_equal(getattr(lazy, name), getattr(eager, name)), name  # all of them

@@ -97,11 +97,19 @@ class StallMap:
         return dict(zip(self.ids, self.kinds, strict=True))
 
     def to_utm(self, projection: UtmProjection) -> StallMapUtm:
-        polys = []
-        for ring in self.polygons_lonlat:
-            x, y = projection.forward(ring[:, 1], ring[:, 0])
-            polys.append(np.column_stack([x, y]))
-        return StallMapUtm.from_polygons(list(self.ids), list(self.kinds), polys)
+        """The stalls in the projection's plane. One transform for every corner (PROJ
+        works point by point, so the same metres as a call per stall), and the stalls'
+        rectangles worked out only for the stalls the detector takes (``take``): a town's
+        map has tens of thousands of stalls and a segment passes a few dozen."""
+        rings = self.polygons_lonlat
+        if not rings:
+            return StallMapUtm.from_polygons([], [], [])
+        lonlat = np.concatenate(rings)
+        x, y = projection.forward(lonlat[:, 1], lonlat[:, 0])
+        xy = np.column_stack([x, y])
+        ends = np.cumsum([len(r) for r in rings])[:-1]
+        polys = np.split(xy, ends)
+        return StallMapUtm.from_polygons(list(self.ids), list(self.kinds), polys, lazy=True)
 
 
 @dataclass
@@ -126,16 +134,86 @@ class StallMapUtm:
         return len(self.ids)
 
     @staticmethod
-    def from_polygons(ids: list[str], kinds: list[str], polys: list[np.ndarray]) -> StallMapUtm:
+    def from_polygons(
+        ids: list[str], kinds: list[str], polys: list[np.ndarray], lazy: bool = False
+    ) -> StallMapUtm:
+        """``lazy``: each stall's rectangle (axis, width, length) worked out at its first
+        use, by ``take`` or by reading the arrays."""
+        centers = polygon_centroids(polys)
+        if lazy:
+            return _LazyRectsMapUtm(ids, kinds, polys, centers)
+        rects = _rects(polys, range(len(polys)))
+        return StallMapUtm(ids, kinds, polys, centers, *rects)
+
+    def take(self, idx: np.ndarray) -> StallMapUtm:
+        """The stalls ``idx``."""
+        return StallMapUtm(
+            [self.ids[i] for i in idx],
+            [self.kinds[i] for i in idx],
+            [self.polygons_m[i] for i in idx],
+            self.centers_m[idx],
+            self.axis_long[idx],
+            self.width_m[idx],
+            self.length_m[idx],
+        )
+
+
+def _rects(polys: list[np.ndarray], which) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(axis_long, width_m, length_m) of the stalls ``which``, by min_area_rect."""
+    which = list(which)
+    axes = np.zeros((len(which), 2))
+    widths = np.zeros(len(which))
+    lengths = np.zeros(len(which))
+    for j, i in enumerate(which):
+        axes[j], lengths[j], widths[j] = min_area_rect(polys[i])
+    return axes, widths, lengths
+
+
+class _LazyRectsMapUtm(StallMapUtm):
+    """A StallMapUtm whose rectangles are worked out per stall at first need."""
+
+    def __init__(self, ids, kinds, polys, centers) -> None:
         n = len(polys)
-        centers = np.zeros((n, 2))
-        axes = np.zeros((n, 2))
-        widths = np.zeros(n)
-        lengths = np.zeros(n)
-        for i, p in enumerate(polys):
-            centers[i] = polygon_centroid(p)
-            axes[i], lengths[i], widths[i] = min_area_rect(p)
-        return StallMapUtm(ids, kinds, polys, centers, axes, widths, lengths)
+        self.ids, self.kinds, self.polygons_m, self.centers_m = ids, kinds, polys, centers
+        self._axis, self._width, self._length = np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+        self._done = np.zeros(n, dtype=bool)
+
+    def _ensure(self, idx) -> None:
+        todo = np.flatnonzero(~self._done[idx]) if np.size(idx) else []
+        need = np.unique(np.asarray(idx)[todo]) if len(todo) else []
+        if len(need):
+            a, w, ln = _rects(self.polygons_m, need.tolist())
+            self._axis[need], self._width[need], self._length[need] = a, w, ln
+            self._done[need] = True
+
+    # the arrays in full: every stall's rectangle (what a caller reading them all needs)
+    @property
+    def axis_long(self) -> np.ndarray:  # type: ignore[override]
+        self._ensure(np.arange(len(self.ids)))
+        return self._axis
+
+    @property
+    def width_m(self) -> np.ndarray:  # type: ignore[override]
+        self._ensure(np.arange(len(self.ids)))
+        return self._width
+
+    @property
+    def length_m(self) -> np.ndarray:  # type: ignore[override]
+        self._ensure(np.arange(len(self.ids)))
+        return self._length
+
+    def take(self, idx: np.ndarray) -> StallMapUtm:
+        idx = np.asarray(idx, dtype=np.intp)
+        self._ensure(idx)
+        return StallMapUtm(
+            [self.ids[i] for i in idx],
+            [self.kinds[i] for i in idx],
+            [self.polygons_m[i] for i in idx],
+            self.centers_m[idx],
+            self._axis[idx],
+            self._width[idx],
+            self._length[idx],
+        )
 
 
 # -- geometry (pure) ---------------------------------------------------------------------
@@ -157,6 +235,30 @@ def polygon_centroid(p: np.ndarray) -> np.ndarray:
     if abs(a) < 1e-12:
         return o
     return o + np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * a)
+
+
+def polygon_centroids(polys: list[np.ndarray]) -> np.ndarray:
+    """(n, 2): polygon_centroid of each ring, the rings of one corner count at a time (the
+    same sums in the same order, so the same floats; tests/test_stallmap.py checks)."""
+    out = np.zeros((len(polys), 2))
+    by_k: dict[int, list[int]] = {}
+    for i, p in enumerate(polys):
+        by_k.setdefault(len(p), []).append(i)
+    for idx in by_k.values():
+        P = np.stack([polys[i] for i in idx])  # (m, k, 2)
+        o = P.mean(axis=1)
+        q = P - o[:, None, :]
+        x, y = q[:, :, 0], q[:, :, 1]
+        xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+        cross = x * yn - xn * y
+        a = cross.sum(axis=1) / 2.0
+        sums = np.column_stack([((x + xn) * cross).sum(axis=1), ((y + yn) * cross).sum(axis=1)])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = o + sums / (6.0 * a)[:, None]
+        flat = np.abs(a) < 1e-12  # polygon_centroid's degenerate ring: the corners' mean
+        c[flat] = o[flat]
+        out[idx] = c
+    return out
 
 
 def min_area_rect(p: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -218,6 +320,7 @@ def _segments_cross(p1, p2, p3, p4) -> bool:
 def self_intersects(p: np.ndarray) -> bool:
     """Whether an open ring's outline crosses or touches itself (other than at the shared
     corner of adjacent edges)."""
+    p = p.tolist()  # Python floats: the same double arithmetic as numpy's scalars, faster
     k = len(p)
     for i in range(k):
         a, b = p[i], p[(i + 1) % k]
@@ -318,7 +421,7 @@ def _parse_ring(geom) -> tuple[np.ndarray | None, str | None]:
     ring = ring[keep]
     if len(ring) > 1 and np.all(ring[-1] == ring[0]):
         ring = ring[:-1]
-    if len(np.unique(ring, axis=0)) < 3:
+    if len(set(map(tuple, ring.tolist()))) < 3:  # np.unique(ring, axis=0), faster
         return None, "fewer than 3 distinct corners"
     return ring, None
 

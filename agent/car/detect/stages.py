@@ -541,16 +541,9 @@ STAGES = (
 
 
 def submap(stalls: StallMapUtm, idx: np.ndarray) -> StallMapUtm:
-    """The stalls ``idx`` of ``stalls``."""
-    return StallMapUtm(
-        [stalls.ids[i] for i in idx],
-        [stalls.kinds[i] for i in idx],
-        [stalls.polygons_m[i] for i in idx],
-        stalls.centers_m[idx],
-        stalls.axis_long[idx],
-        stalls.width_m[idx],
-        stalls.length_m[idx],
-    )
+    """The stalls ``idx`` of ``stalls`` (a map's rectangles are worked out for these
+    only: StallMapUtm.take)."""
+    return stalls.take(idx)
 
 
 def shift_xy(frame: PathFrame, s, along, left) -> np.ndarray:
