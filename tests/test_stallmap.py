@@ -240,3 +240,26 @@ def test_to_utm_works_rectangles_out_for_the_stalls_taken_only():
     for name in ("axis_long", "width_m", "length_m"):
         assert np.array_equal(getattr(part, name), getattr(eager, name)[idx]), name
         assert np.array_equal(getattr(lazy, name), getattr(eager, name)), name  # all of them
+
+
+@pytest.mark.parametrize(
+    "ring, why",
+    [
+        ([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 0.0]], None),
+        ([[0.0, 0.0], [1, 0.0], [1.0, 1.0], [0.0, 0.0]], None),  # an int: the checked path
+        ([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 0.0]], "fewer than 3 distinct corners"),
+        ([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], "unclosed ring"),
+        ([[0.0, 0.0], [1.0, True], [1.0, 1.0], [0.0, 0.0]], "non-numeric coordinate"),
+        ([[0.0, 0.0], [1.0, 95.0], [1.0, 1.0], [0.0, 0.0]], "coordinate out of range"),
+        ([[0.0, 0.0], [float("nan"), 1.0], [1.0, 1.0], [0.0, 0.0]], "non-numeric coordinate"),
+        ([[0.0, 0.0], "ab", [1.0, 1.0], [0.0, 0.0]], "a corner is not a [lon, lat] pair"),
+    ],
+)
+def test_ring_reading_fast_and_checked_paths_agree(ring, why):
+    from agent.model.stallmap import _parse_ring
+
+    got, reason = _parse_ring({"type": "Polygon", "coordinates": [ring]})
+    if why is None:
+        assert reason is None and got.dtype == np.float64 and got.shape == (3, 2)
+    else:
+        assert got is None and reason.startswith(why), reason

@@ -392,6 +392,25 @@ def _num(v) -> float | None:
     return f if math.isfinite(f) else None
 
 
+def _plain_corners(ring: list) -> list[tuple[float, float]] | None:
+    """The corners of a ring written the usual way (every one a [lon, lat] list of two
+    finite floats in range) as _parse_ring's loop reads them, without its per-value
+    checks; None for any other ring, which the loop then reads (and says what is wrong)."""
+    try:
+        pts = [(lon, lat) for lon, lat in ring]
+    except (TypeError, ValueError):
+        return None
+    for pos, (lon, lat) in zip(ring, pts, strict=True):
+        if (
+            type(pos) is not list
+            or type(lon) is not float
+            or type(lat) is not float
+            or not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0)  # NaN fails too
+        ):
+            return None
+    return pts
+
+
 def _parse_ring(geom) -> tuple[np.ndarray | None, str | None]:
     """The exterior ring of a GeoJSON Polygon as an open (k, 2) array, or why not."""
     if not isinstance(geom, dict) or geom.get("type") != "Polygon":
@@ -402,28 +421,29 @@ def _parse_ring(geom) -> tuple[np.ndarray | None, str | None]:
         return None, "no polygon coordinates"
     if len(rings[0]) > MAX_CORNERS + 1:  # + 1: the closing corner
         return None, f"more than {MAX_CORNERS} corners"
-    pts = []
-    for pos in rings[0]:
-        if not isinstance(pos, list | tuple) or len(pos) < 2:
-            return None, "a corner is not a [lon, lat] pair"
-        lon, lat = _num(pos[0]), _num(pos[1])
-        if lon is None or lat is None:
-            return None, "non-numeric coordinate"
-        if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
-            return None, "coordinate out of range (lon, lat order?)"
-        pts.append((lon, lat))
+    pts = _plain_corners(rings[0])
+    if pts is None:
+        pts = []
+        for pos in rings[0]:
+            if not isinstance(pos, list | tuple) or len(pos) < 2:
+                return None, "a corner is not a [lon, lat] pair"
+            lon, lat = _num(pos[0]), _num(pos[1])
+            if lon is None or lat is None:
+                return None, "non-numeric coordinate"
+            if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+                return None, "coordinate out of range (lon, lat order?)"
+            pts.append((lon, lat))
     if len(pts) < 2 or pts[0] != pts[-1]:
         return None, "unclosed ring"
-    ring = np.array(pts[:-1], dtype=np.float64)
     # drop repeated consecutive corners (a digitising artefact), then count what is left
-    keep = np.ones(len(ring), dtype=bool)
-    keep[1:] = np.any(ring[1:] != ring[:-1], axis=1)
-    ring = ring[keep]
-    if len(ring) > 1 and np.all(ring[-1] == ring[0]):
-        ring = ring[:-1]
-    if len(set(map(tuple, ring.tolist()))) < 3:  # np.unique(ring, axis=0), faster
+    # (on the tuples: a stall's handful of corners is quicker in Python than in numpy)
+    corners = pts[:-1]
+    kept = corners[:1] + [c for prev, c in zip(corners[:-1], corners[1:], strict=True) if c != prev]
+    if len(kept) > 1 and kept[-1] == kept[0]:
+        kept = kept[:-1]
+    if len(set(kept)) < 3:
         return None, "fewer than 3 distinct corners"
-    return ring, None
+    return np.array(kept, dtype=np.float64), None
 
 
 def _osm_tags(props: dict) -> dict:
