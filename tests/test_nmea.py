@@ -368,3 +368,32 @@ def test_read_corpus_log_with_locations():
     assert skips.counts["nmea: bad checksum"] == 23
     assert skips.examples["nmea: bad checksum"][0].endswith("firefly-II.log:6")
     assert (f.quality == 0).all()
+
+
+def test_checksum_and_degrees_are_pynmea2s():
+    import random
+
+    from pynmea2.nmea_utils import dm_to_sd as pynmea2_dm_to_sd
+
+    from agent.car.gps import nmea
+
+    rng = random.Random(5)
+    alphabet = "GPRMC,0123456789.ABNSEW*$é€\x00\x7f"
+    for _ in range(5000):
+        text = "".join(rng.choice(alphabet) for _ in range(rng.randint(0, 90)))
+        ref = 0
+        for b in text.encode("latin-1", "replace"):
+            ref ^= b
+        assert nmea._xor(text) == ref, text
+    values = ["", "0", "4217.1234", "08343.000001", "17.5", "4217", "a4217.1", "4217.5\n", "٤٢١٧.٥"]
+    values += [f"{rng.uniform(0, 18000):.{rng.randint(1, 7)}f}" for _ in range(2000)]
+    for v in values:
+        try:
+            ref = pynmea2_dm_to_sd(v)
+        except ValueError:
+            ref = "ValueError"
+        try:
+            got = nmea.dm_to_sd(v)
+        except ValueError:
+            got = "ValueError"
+        assert got == ref, v

@@ -55,7 +55,6 @@ from datetime import date
 import numpy as np
 import pynmea2
 from pynmea2.nmea_utils import datestamp as _pynmea2_datestamp
-from pynmea2.nmea_utils import dm_to_sd
 
 from agent.car.gps.fixes import Fixes
 from agent.model.errors import SkipCounter
@@ -111,6 +110,21 @@ def _xor(text: str) -> int:
     for b in text.encode("latin-1", "replace"):
         c ^= b
     return c
+
+
+# pynmea2.nmea_utils.dm_to_sd's pattern, compiled once (it calls re.match per value)
+_DM = re.compile(r"^(\d+)(\d\d\.\d+)$")
+
+
+def dm_to_sd(dm):
+    """pynmea2.nmea_utils.dm_to_sd, line for line, with the pattern compiled once."""
+    if not dm or dm == "0":
+        return 0.0
+    r = _DM.match(dm)
+    if not r:
+        raise ValueError(f"Geographic coordinate value '{dm}' is not valid DDDMM.MMM")
+    d, m = r.groups()
+    return float(d) + float(m) / 60
 
 
 def _tod_s(s: str) -> float | None:
