@@ -241,3 +241,24 @@ def test_stage_table_times_every_stage_beside_the_baseline(tmp_path, capsys):
     for target in ("replay >= 300x real time, dense", "decoding >= 300,000", "NMEA parsing"):
         got = [ln for ln in lines if target in ln]
         assert len(got) == 2 and all(g.split()[0] in ("PASS", "FAIL") for g in got), target
+
+
+def test_timed_replay_gives_the_same_messages_and_times_every_stage(small_trip):
+    from agent.car.detect.stages import STAGES
+    from agent.lab.bench.stage_times import FRONT, StageClock, instrumented
+
+    plain = replay_trip(find_trip(small_trip)).messages
+    ticks = iter(range(10**9))
+    sc = StageClock(clock=lambda: float(next(ticks)))  # a clock injected: one tick a call
+    with instrumented(sc):
+        timed = replay_trip(find_trip(small_trip)).messages
+    assert timed == plain
+    assert sc.segments == len(plain) and sc.points > 0
+    for name in [*FRONT, *(s.__name__ for s in STAGES), "message"]:
+        assert sc.s.get(name, 0) > 0, name
+    # outside the block the pipeline is the plain one again
+    from agent.car import pipeline
+    from agent.car.detect import occupancy
+
+    assert pipeline.Segmenter.__name__ == "Segmenter"
+    assert occupancy.detect_segment.__name__ == "detect_segment"

@@ -53,6 +53,13 @@ def _svm() -> tuple[ModuleType, ModuleType | None]:
     return sklearn.svm, _libsvm
 
 
+def preload() -> None:
+    """Imports scikit-learn now rather than at the first fit: for what times segments (the
+    bench's children, before their clocks; a live agent's worker before its first close,
+    which would otherwise carry the ~1 s import)."""
+    _svm()
+
+
 @dataclass(frozen=True)
 class MarginGap:
     start_xy: np.ndarray  # (2,) where the first cluster's margin line crosses the row line

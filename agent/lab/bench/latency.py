@@ -114,7 +114,10 @@ class _LiveLoad:
 
 def child(args: dict, emit) -> None:
     """Child task: close -> message latency of each segment, the daemon's way."""
+    from agent.car.detect import margins
     from agent.car.pipeline import SegmentProcessor
+
+    margins.preload()  # a daemon's start-up, not its first segment's latency
     from agent.model.messages import MessageWriter
 
     runs = []  # (processor, projection, segment, the trip's name)

@@ -27,13 +27,15 @@ TARGET_X = 100.0  # replay at least 100 times faster than real time
 def child(args: dict, emit) -> None:
     """Child task: the agent's replay of one trip (imports first, not timed)."""
     t0 = time.perf_counter()
-    import agent.car.detect.occupancy  # noqa: F401 - scikit-learn and scipy come with it
+    import agent.car.detect.occupancy  # noqa: F401 - scipy comes with it
     import agent.car.pipeline  # noqa: F401
     import agent.model.messages  # noqa: F401
+    from agent.car.detect import margins
     from agent.car.replay import replay_trip
     from agent.car.trip import find_trip
     from agent.lab.bench.baseline import stall_states
 
+    margins.preload()  # scikit-learn: imported at the first fit otherwise, inside the clock
     import_s = time.perf_counter() - t0
     trip = find_trip(args["trip"])
     rss0, hwm0 = rss_kb(), peak_rss_kb()

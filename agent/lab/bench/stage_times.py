@@ -171,7 +171,7 @@ def child(args: dict, emit) -> None:
     from agent.car.trip import find_trip
     from agent.lab.bench import baseline as base
 
-    margins._svm()  # scikit-learn before the clock, as section (b) does
+    margins.preload()  # scikit-learn before the clock, as section (b) does
     trip = find_trip(args["trip"])
     sc = StageClock()
     is_base = bool(args.get("baseline"))
