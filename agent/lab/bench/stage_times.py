@@ -142,12 +142,25 @@ def instrumented(sc: StageClock, baseline: bool = False) -> Iterator[None]:
                 push = sc.wrap("decode", dec.push)
                 flush = sc.wrap("decode", dec.flush)
 
+            parser = pipeline.NmeaParser
+
+            class TimedParser(parser):
+                feed = sc.wrap("nmea", parser.feed)
+                flush = sc.wrap("nmea", parser.flush)
+
             read = replay.read_can_log
+            lines = replay.iter_nmea_lines
             enter(_patched(pipeline, "BusDecoders", TimedDecoders))
+            enter(_patched(pipeline, "NmeaParser", TimedParser))
             enter(
                 _patched(replay, "read_can_log", lambda *a, **k: sc.iterate("read", read(*a, **k)))
             )
-            enter(_patched(replay, "read_nmea_log", sc.wrap("nmea", replay.read_nmea_log)))
+            # the log's lines as read (the driver hands them to the parser, timed above)
+            enter(
+                _patched(
+                    replay, "iter_nmea_lines", lambda *a, **k: sc.iterate("nmea", lines(*a, **k))
+                )
+            )
             enter(_patched(replay, "load_stall_map", sc.wrap("map", replay.load_stall_map)))
         yield
 
