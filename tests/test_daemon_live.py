@@ -25,17 +25,11 @@ import pytest
 from agent.car.interfaces.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.sinks.spool import read_spool
-from agent.cli.harness import (
-    DaemonProcess,
-    GpsPlayer,
-    PtyGps,
-    PythonCanPlayer,
-    daemon_argv,
-    gps_schedule,
-    private_udp_multicast,
-    radar_frames,
-    slice_trip,
-)
+from agent.lab.harness.daemon import DaemonProcess, daemon_argv
+from agent.lab.harness.files import gps_schedule, radar_frames, slice_trip
+from agent.lab.harness.gps import GpsPlayer, PtyGps
+from agent.lab.harness.players import PythonCanPlayer
+from agent.lab.harness.vcan import private_udp_multicast
 from agent.model.auth import add_key, verify
 from agent.model.errors import SkipCounter
 from agent.model.vehicle import load_vehicle

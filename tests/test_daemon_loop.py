@@ -19,7 +19,7 @@ import agent.car.daemon as daemon_mod
 from agent.car.can_frames import FrameBatch
 from agent.car.daemon import Daemon, DaemonParts
 from agent.car.pipeline import FrontEnd
-from agent.cli.harness import radar_frames
+from agent.lab.harness.files import radar_frames
 from agent.model.vehicle import load_vehicle
 
 PILOT = Path(__file__).resolve().parents[1] / "replay_logs" / "pilot"

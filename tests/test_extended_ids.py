@@ -364,8 +364,8 @@ def test_frame_key_helpers():
     assert frame_key(0x60A, True) == 0x60A | EXT
     assert frame_key(0x800, False) == 0x800 | EXT  # no 11-bit frame has it
     assert split_key(0x60A | EXT) == (0x60A, True) and split_key(0x60A) == (0x60A, False)
-    from agent.cli.harness import _raw_id
+    from agent.lab.harness.players import raw_can_id
 
-    assert _raw_id(np.uint32(0x60A | EXT)) == 0x60A | EXT
-    assert _raw_id(np.uint32(0x60A)) == 0x60A
-    assert _raw_id(0x18FEF100) == 0x18FEF100 | EXT
+    assert raw_can_id(np.uint32(0x60A | EXT)) == 0x60A | EXT
+    assert raw_can_id(np.uint32(0x60A)) == 0x60A
+    assert raw_can_id(0x18FEF100) == 0x18FEF100 | EXT

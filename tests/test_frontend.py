@@ -11,7 +11,7 @@ from agent.car.can_frames import FrameBatch
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.pipeline import FrontEnd
 from agent.car.replay import fixes_time_key
-from agent.cli.harness import radar_frames
+from agent.lab.harness.files import radar_frames
 from agent.model.errors import SkipCounter
 from agent.model.vehicle import load_vehicle
 

@@ -17,18 +17,15 @@ import pytest
 
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.trip import find_trip
-from agent.cli.harness import (
-    HarnessEnvError,
+from agent.lab.harness.compare import StallView, differing_stalls, stall_views
+from agent.lab.harness.files import (
     NmeaStretcher,
-    StallView,
-    bring_up_vcan,
-    differing_stalls,
     gps_schedule,
     radar_frames,
     slice_trip,
-    stall_views,
     stretch_trip,
 )
+from agent.lab.harness.vcan import HarnessEnvError, bring_up_vcan
 from agent.model.errors import InputError, SkipCounter
 
 REPO = Path(__file__).resolve().parents[1]
@@ -160,7 +157,7 @@ def test_load_generator_makes_real_object_lists_and_a_drive():
     drive places the parked cars where they are: the benchmark exercises the whole path."""
     from agent.car.can_frames import FrameBatch
     from agent.car.pipeline import Pipeline
-    from agent.cli.harness import LoadDrive, load_frames
+    from agent.lab.harness.load_gen import LoadDrive, load_frames
     from agent.model.vehicle import load_vehicle
 
     vehicle = load_vehicle(PILOT / "vehicle.toml")

@@ -12,7 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-from agent.cli.harness import DaemonProcess, PtyGps, private_udp_multicast
+from agent.lab.harness.daemon import DaemonProcess
+from agent.lab.harness.gps import PtyGps
+from agent.lab.harness.vcan import private_udp_multicast
 
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"

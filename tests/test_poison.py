@@ -27,7 +27,8 @@ import pytest
 
 from agent.backend.service import FusionService, ServiceConfig
 from agent.car.sinks.spool import SpoolSink, last_spooled_seq, read_spool, scan_spool
-from agent.cli.harness import DaemonProcess, daemon_argv, private_udp_multicast
+from agent.lab.harness.daemon import DaemonProcess, daemon_argv
+from agent.lab.harness.vcan import private_udp_multicast
 from agent.model.auth import add_key, sign
 from agent.model.calibration import load_calibration
 from agent.model.errors import SkipCounter

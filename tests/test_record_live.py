@@ -13,16 +13,11 @@ import numpy as np
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.replay import replay_trip
 from agent.car.trip import find_trip
-from agent.cli.harness import (
-    DaemonProcess,
-    GpsPlayer,
-    PtyGps,
-    PythonCanPlayer,
-    gps_schedule,
-    private_udp_multicast,
-    radar_frames,
-    slice_trip,
-)
+from agent.lab.harness.daemon import DaemonProcess
+from agent.lab.harness.files import gps_schedule, radar_frames, slice_trip
+from agent.lab.harness.gps import GpsPlayer, PtyGps
+from agent.lab.harness.players import PythonCanPlayer
+from agent.lab.harness.vcan import private_udp_multicast
 from agent.model.errors import SkipCounter
 
 REPO = Path(__file__).resolve().parents[1]

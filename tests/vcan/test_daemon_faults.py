@@ -32,19 +32,11 @@ from agent.car.io.nmealog import read_nmea_log
 from agent.car.pipeline import FrontEnd
 from agent.car.sinks.spool import read_spool
 from agent.car.trip import find_trip
-from agent.cli.harness import (
-    DaemonProcess,
-    GpsPlayer,
-    LoadDrive,
-    PtyGps,
-    RawSender,
-    SocketCanPlayer,
-    daemon_argv,
-    gps_schedule,
-    load_frames,
-    radar_frames,
-    stretch_trip,
-)
+from agent.lab.harness.daemon import DaemonProcess, daemon_argv
+from agent.lab.harness.files import gps_schedule, radar_frames, stretch_trip
+from agent.lab.harness.gps import GpsPlayer, PtyGps
+from agent.lab.harness.load_gen import LoadDrive, RawSender, load_frames
+from agent.lab.harness.players import SocketCanPlayer
 from agent.model.errors import SkipCounter
 from agent.model.vehicle import load_vehicle
 

@@ -2,7 +2,7 @@
 with canplayer onto vcan0 and its NMEA through a pty, at the recorded pace, through the
 live daemon, gives the same stalls with the same states as the offline replay
 (`parkagent harness replay_logs/pilot`, run in-process so the test can read its report).
-PARKAGENT_HARNESS_RATE slows it down (a time-stretched copy, see agent/cli/harness.py) on a
+PARKAGENT_HARNESS_RATE slows it down (a time-stretched copy, see agent/lab/harness/files.py) on a
 machine too slow for the recorded pace."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.cli.harness import run_trip
+from agent.lab.harness.trip_mode import run_trip
 
 pytestmark = pytest.mark.vcan
 PILOT = Path(__file__).resolve().parents[2] / "replay_logs" / "pilot"

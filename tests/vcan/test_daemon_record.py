@@ -15,15 +15,10 @@ import pytest
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.replay import replay_trip
 from agent.car.trip import find_trip
-from agent.cli.harness import (
-    DaemonProcess,
-    FrameObserver,
-    GpsPlayer,
-    PtyGps,
-    gps_schedule,
-    radar_frames,
-    slice_trip,
-)
+from agent.lab.harness.daemon import DaemonProcess
+from agent.lab.harness.files import gps_schedule, radar_frames, slice_trip
+from agent.lab.harness.gps import GpsPlayer, PtyGps
+from agent.lab.harness.players import FrameObserver
 from agent.model.errors import SkipCounter
 
 pytestmark = pytest.mark.vcan

@@ -156,7 +156,7 @@ def test_a_classic_mtu_interface_carries_no_fd_frame(make_vcan, can_utils):
 
 
 def test_harness_plays_fd_buses_through_the_daemon(make_vcan, can_utils, mando_trip, tmp_path):
-    from agent.cli.harness import run_trip
+    from agent.lab.harness.trip_mode import run_trip
 
     if shutil.which("ip") is None:
         pytest.fail("no ip command")
