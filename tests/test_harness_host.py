@@ -24,6 +24,7 @@ from agent.lab.harness.files import (
     radar_frames,
     slice_trip,
     stretch_trip,
+    write_as_played,
 )
 from agent.lab.harness.vcan import HarnessEnvError, bring_up_vcan
 from agent.model.errors import InputError, SkipCounter
@@ -81,6 +82,30 @@ def test_schedule_needs_host_prefixes(tmp_path):
         gps_schedule(p, 0.0)
     p.write_text("(100.5) $GPTXT,a*00\n(100.0) $GPTXT,b*00\n")
     assert gps_schedule(p, 100.0) == [(0.0, "$GPTXT,b*00"), (0.5, "$GPTXT,a*00")]
+
+
+def test_the_trip_as_played_has_the_times_things_went_out(tmp_path):
+    # What the live daemon stamped: each frame at its send time, each line at its write.
+    src = find_trip(slice_trip(PILOT, tmp_path / "slice", 3.0))
+    frames = radar_frames(src.radar)
+    rng = np.random.default_rng(1)
+    times = frames.t + 1000.0 + np.cumsum(rng.uniform(0.0, 1e-4, len(frames)))
+    times[5] = np.nan  # a frame the player could not send is not in it
+    schedule = gps_schedule(src.gps, float(frames.t[0]))
+    written = [(1000.0 + float(frames.t[0]) + off + 0.05, text) for off, text in schedule[:-1]]
+    out = write_as_played(src, frames, times, written, tmp_path / "played")
+    got = radar_frames(out.radar)
+    keep = np.isfinite(times)
+    assert len(got) == len(frames) - 1
+    np.testing.assert_allclose(got.t, times[keep], atol=1e-6)
+    assert np.array_equal(got.can_id, frames.can_id[keep])
+    assert np.array_equal(got.data, frames.data[keep])
+    assert list(got.channel_names()) == list(frames.channel_names()[keep])
+    again = gps_schedule(out.gps, 1000.0 + float(frames.t[0]))
+    assert [text for _, text in again] == [text for _, text in schedule[:-1]]
+    want = [off + 0.05 for off, _ in schedule[:-1]]
+    np.testing.assert_allclose([t for t, _ in again], want, atol=2e-6)
+    assert out.vehicle.read_bytes() == src.vehicle.read_bytes()
 
 
 def view(*states: bool) -> StallView:
@@ -148,6 +173,10 @@ def test_a_pilot_slice_through_the_live_daemon_matches_the_replay(tmp_path):
     assert d["daemon_exit"] == 0
     assert d["frames_received"] == d["frames_expected"] > 2000
     assert d["messages_live"] == d["messages_offline"] >= 1
+    # Compared with the replay of what was played, every line was read and the two runs'
+    # clocks agree to the daemon's read latency.
+    assert d["gps_lines_read"] == d["gps_lines_written"] > 300
+    assert abs(d["timing"]["clock_shift_s"]) < 0.02
     assert set(d["differ"]) <= set(d["allowed"]) and len(d["stalls"]) >= 3
     assert "result: PASS" in r.stdout and "P-00" in r.stdout
 

@@ -6,7 +6,7 @@
 
 Trip mode (agent/lab/harness/trip_mode.py): brings vcan0 up where it may, starts `parkagent
 run`, plays radar.log with canplayer and gps.nmea through a pty at the recorded pace, and
-compares the daemon's spooled messages with the offline replay of the same trip
+compares the daemon's spooled messages with the replay of the trip as it was played
 (agent/lab/harness/compare.py: which differences are allowed and why). ``--rate R`` plays a
 time-stretched copy (agent/lab/harness/files.py). Load mode (load_mode.py): saturates the
 bus and reports frames sent, received and dropped, and the daemon's CPU and memory.
@@ -35,8 +35,11 @@ def add_parser(sub) -> None:
         description=(
             "Trip mode: brings vcan0 up, starts `parkagent run`, plays the trip's radar.log "
             "with canplayer and its gps.nmea through a pty at the recorded pace, then "
-            "compares the daemon's spooled messages with `parkagent replay` of the same trip "
-            "(per stall: reported or not, last and majority state) and prints a pass/fail "
+            "waits until the daemon has taken in every frame and NMEA line, and compares its "
+            "spooled messages with `parkagent replay` of the trip as it was played (each "
+            "frame and line at the time it went out; per stall: reported or not, last and "
+            "majority state; a stall may differ only where the replay itself changes with "
+            "the radar clock shifted by the measured clock difference) and prints a pass/fail "
             "table. --load: saturates the bus and prints frames sent/received/dropped and the "
             "daemon's CPU share. Exit 0 pass, 1 fail, 2 bad input, 3 no CAN here."
         ),

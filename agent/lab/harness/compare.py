@@ -1,19 +1,21 @@
-"""The live run against the offline replay: per stall, reported or not, last and majority
-state; the timing that may make them differ; the verdict and its report.
+"""The live run against the replay: per stall, reported or not, last and majority state;
+the timing that may make them differ; the verdict and its report.
 
-Timing, and what jitter may change. Poses come from the UTC times inside the sentences,
-so they are identical live and offline, and so are the segment cuts (a heading cut is a
-pose event). What differs is where each radar cycle lands on the GPS clock: live, a cycle
-is stamped when the kernel receives its status frame and mapped to GPS time through the
-clock offset the daemon learns from the pty's receive times; canplayer's and the GPS
-writer's scheduling delays shift that by some milliseconds (delta, measured from the
-harness's own socket and the daemon's clock offset). A shift of delta moves every point by
-speed * delta along the path and moves the points within delta of a cut into the
-neighbouring segment. So a stall may differ only if its judgement changes when the
-offline replay itself is run with the radar clock shifted by +-D, D the measured bound of
-delta (at least MIN_DELTA_S). If live and offline agree exactly nothing more is run;
-otherwise the harness runs those two shifted replays, and the N stalls that change there
-are the ones allowed to differ (N is printed; every other difference fails).
+What is compared. The replay is of the trip as it was played (files.write_as_played): each
+frame at the time it went out, each NMEA line at the time its write completed. The daemon
+stamped them with those times, so the players' lateness (tens to hundreds of ms on a
+loaded machine, moving every point by speed * lateness) is in both and cannot make them
+differ. What is left is the daemon's own clock: its GPS reader stamps a line when it reads
+it, a little after the write, and its front end places a detection with the clock offset
+of the fixes in at that moment (live as they come, the replay up to a second ahead). Both
+shift the radar clock against the GPS by some milliseconds: delta, the difference of the
+two runs' final clock offsets, plus the lateness of any frame whose send time is unknown.
+A shift of delta moves every point by speed * delta along the path and the points within
+delta of a cut into the neighbouring segment. So a stall may differ only if its judgement
+changes when the replay itself is run with the radar clock shifted by +-D, D the bound of
+delta (at least MIN_DELTA_S). If live and replay agree exactly nothing more is run;
+otherwise the two shifted replays are, and the stalls that change there are the ones
+allowed to differ (their number is printed; every other difference fails).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.lab.harness.daemon import gps_lines_read
 from agent.lab.harness.files import shift_gps
 
 MIN_DELTA_S = 0.02
@@ -104,39 +107,38 @@ def offline_replay(trip, gps_shift_s: float = 0.0, workdir: Path | None = None) 
     }
 
 
-def play_timing(observer, frames, gps_player, offline, final, start_t0=None) -> dict:
-    """How far the live radar clock sat from the offline one (delta, see the docstring)."""
+def play_timing(frames, times, t0_live, estimated, gps_player, replay, final) -> dict:
+    """How the play went and how far the live radar clock sat from the replay's (delta, see
+    the module docstring). ``times``: the wall-clock time each frame went out (as written
+    into the as-played trip); ``estimated``: the lateness measured for frames whose own
+    send time is not known (they were replayed at the recorded pace)."""
+    import numpy as np
+
     out: dict = {}
-    if observer is not None and observer.t0 is not None:
-        n = min(len(observer.stamps), len(frames))
-        rel_log = frames.t[:n] - frames.t[0]
-        err = [observer.stamps[i] - observer.t0 - float(rel_log[i]) for i in range(n)]
-        out["radar_frames_seen"] = len(observer.stamps)
-        out["observer_drops"] = observer.dropped
-        out["radar_lateness_p50_s"] = _pct(err, 0.5)
-        out["radar_lateness_p99_s"] = _pct(err, 0.99)
-        out["radar_lateness_max_s"] = max(err) if err else math.nan
-        t0_live, t0_log = observer.t0, float(frames.t[0])
-    else:
-        t0_live, t0_log = start_t0, float(frames.t[0])
+    late = np.asarray(times, float) - (t0_live + (frames.t - frames.t[0]))
+    late = late[np.isfinite(late)].tolist()
+    if late:  # against the recorded pace: what the as-played replay takes out
+        out["radar_lateness_p50_s"] = _pct(late, 0.5)
+        out["radar_lateness_p99_s"] = _pct(late, 0.99)
+        out["radar_lateness_max_s"] = max(late)
     if gps_player is not None and gps_player.lateness:
         out["gps_write_lateness_p50_s"] = _pct(gps_player.lateness, 0.5)
         out["gps_write_lateness_max_s"] = max(gps_player.lateness)
     live_offset = final.get("clock_offset_s")
-    if live_offset is not None and t0_live is not None and math.isfinite(offline["offset_s"]):
-        # Live GPS time of a frame = t_kernel - live_offset; offline = t_log - offline_offset.
-        # With t_kernel = t0_live + (t_log - t0_log) + lateness:
-        clock = (t0_live - t0_log) - (live_offset - offline["offset_s"])
+    if live_offset is not None and math.isfinite(replay["offset_s"]):
+        # Both runs place a frame stamped t at GPS time t - offset, with the same t.
+        clock = replay["offset_s"] - live_offset
         out["clock_shift_s"] = clock
-        lo = out.get("radar_lateness_p50_s", 0.0)
-        hi = out.get("radar_lateness_p99_s", 0.0)
+        lo, hi = (_pct(estimated, 0.5), _pct(estimated, 0.99)) if estimated else (0.0, 0.0)
         out["delta_s"] = [clock + lo, clock + hi]
     return out
 
 
 def trip_report(
-    original, trip, rate, offline, live, final, rc, expected, n_frames, timing, gps_player, daemon
+    original, trip, rate, offline, live, final, rc, expected, n_frames, timing, gps_player
 ) -> Report:
+    """The verdict: live against the replay of ``trip`` (the trip as played), per stall,
+    and whether the daemon took in every frame and NMEA line it was sent."""
     off = stall_views(offline["messages"])
     liv = stall_views(live)
     differ = differing_stalls(off, liv)
@@ -161,23 +163,26 @@ def trip_report(
     if received < expected:
         lines.append(f"    the daemon's CAN reader: {dict(sorted(cc.items()))}")
     gw = gps_player.written if gps_player else 0
+    gps_read = gps_lines_read(final)
     lines.append(
-        f"  gps: {gw} lines written, daemon fixes {final.get('fixes')} (offline "
-        f"{offline['fixes']}); points live {final.get('points')} / offline {offline['points']}"
+        f"  gps: {gw} lines written, {gps_read} read by the daemon; fixes live "
+        f"{final.get('fixes')} / offline {offline['fixes']}; "
+        f"points live {final.get('points')} / offline {offline['points']}"
     )
     if timing:
         parts = []
         if "radar_lateness_p50_s" in timing:
             parts.append(
-                f"canplayer lateness p50 {timing['radar_lateness_p50_s'] * 1e3:.1f} ms, "
+                f"radar sent late by p50 {timing['radar_lateness_p50_s'] * 1e3:.1f} ms, "
                 f"p99 {timing['radar_lateness_p99_s'] * 1e3:.1f} ms"
             )
         if "gps_write_lateness_p50_s" in timing:
             parts.append(
-                f"gps write lateness p50 {timing['gps_write_lateness_p50_s'] * 1e3:.1f} ms"
+                f"gps written late by p50 {timing['gps_write_lateness_p50_s'] * 1e3:.1f} ms "
+                "(both replayed as played)"
             )
         if "clock_shift_s" in timing:
-            parts.append(f"clock shift live-offline {timing['clock_shift_s'] * 1e3:+.1f} ms")
+            parts.append(f"clock shift live-replay {timing['clock_shift_s'] * 1e3:+.1f} ms")
         lines.append("  timing: " + "; ".join(parts))
     lines.append(
         f"  messages: offline {len(offline['messages'])}, live {len(live)}; daemon exit {rc}"
@@ -224,6 +229,8 @@ def trip_report(
         problems.append(f"daemon exit status {rc}")
     if received < expected:
         problems.append(f"{expected - received} frames not received")
+    if gps_read < gw:
+        problems.append(f"{gw - gps_read} NMEA lines not read")
     if not live and offline["messages"]:
         problems.append("no message in the spool")
     if bad:
@@ -250,6 +257,8 @@ def trip_report(
         "frames_received": received,
         "frames_read": handed,
         "frames_seen_on_bus": seen,
+        "gps_lines_written": gw,
+        "gps_lines_read": gps_read,
         "socket_drops": lost_socket,
         "queue_drops": lost_queue,
         "daemon_exit": rc,

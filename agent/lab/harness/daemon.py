@@ -1,6 +1,6 @@
 """`parkagent run` as the harness's child process: its command line, its stderr read line
 by line (ready, log lines), its stats file, its CPU and memory, and the wait until it has
-taken in the frames that were played."""
+taken in everything that was played."""
 
 from __future__ import annotations
 
@@ -174,19 +174,36 @@ def rss_kb(pid: int) -> int | None:
     return None
 
 
-def wait_taken_in(daemon: DaemonProcess, expected: int, timeout_s: float) -> None:
-    """Until the daemon has counted every frame the kernel let through, or its counts have
-    stood still for 5 s (a frame lost for good), or the time is up."""
+def gps_lines_read(stats: dict) -> int:
+    """NMEA lines the daemon's GPS readers have handed to its front end's inbox."""
+    readers = stats.get("readers", [])
+    return sum(int(r.get("counts", {}).get("lines", 0)) for r in readers if r.get("kind") != "can")
+
+
+def wait_taken_in(
+    daemon: DaemonProcess, frames: int, timeout_s: float, gps_lines: int | None = None
+) -> bool:
+    """Until the daemon's stats say its front end has handled ``frames`` frames and (if
+    given) its GPS reader has read ``gps_lines`` lines, with nothing left in its inbox; or
+    its counts have stood still for 5 s (something lost for good), or the time is up.
+    True if everything was taken in. A line counted by the reader is in the inbox until
+    handled, and the stats are written between turns of the main loop: an empty inbox
+    there means all of it went through the front end."""
     deadline = time.monotonic() + timeout_s
     last, still_since = None, time.monotonic()
     while time.monotonic() < deadline and daemon.alive():
         s = daemon.stats() or {}
-        now = (s.get("frames"), s.get("fixes"))
-        if s.get("frames", 0) >= expected and s.get("inbox", 1) == 0:
-            time.sleep(1.5)  # the last fixes and one more status write
-            return
+        lines = gps_lines_read(s)
+        if (
+            s.get("frames", 0) >= frames
+            and (gps_lines is None or lines >= gps_lines)
+            and s.get("inbox", 1) == 0
+        ):
+            return True
+        now = (s.get("frames"), lines)
         if now != last:
             last, still_since = now, time.monotonic()
         elif time.monotonic() - still_since > 5.0:
-            return
+            return False
         time.sleep(0.3)
+    return False

@@ -1,6 +1,6 @@
 """The trip files the harness plays: reading them (frames, the GPS schedule, the logged
 interfaces), cutting a trip's first seconds, shifting the GPS clock for the sensitivity
-runs and stretching a trip in time.
+runs, stretching a trip in time, and writing a trip as it was actually played.
 
 Stretching (``--rate R``, R < 1 slower): radar times and NMEA host prefixes are stretched
 around the first radar frame, and the UTC times inside the sentences alike (checksums
@@ -12,6 +12,7 @@ rules (GPS gap, maximum duration) see a slower car.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import re
 import shutil
@@ -268,3 +269,27 @@ def candump_interfaces(radar_path: Path, limit: int = 5000) -> list[str]:
             if i >= limit:
                 break
     return names or ["can0"]
+
+
+def write_as_played(trip, frames, frame_times, gps_played: list[tuple[float, str]], out_dir: Path):
+    """The trip as the players actually played it: the frames that went out (finite
+    ``frame_times``), stamped with those times, in candump -L, and the NMEA lines written,
+    prefixed with the times the writes completed; vehicle file and map copied. The replay
+    of this is the replay of what the daemon received, whatever lateness a loaded machine
+    gave the players. Returns TripFiles."""
+    import numpy as np
+
+    from agent.car.io.candump import write_frames
+    from agent.car.trip import find_trip
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    times = np.asarray(frame_times, float)
+    sent = np.isfinite(times)
+    played = dataclasses.replace(frames.take(sent), t=times[sent])
+    write_frames(out_dir / "radar.log", played)
+    with open(out_dir / "gps.nmea", "w") as f:
+        f.writelines(f"({t:.6f}) {text}\n" for t, text in gps_played)
+    copy_vehicle_file(trip.vehicle, out_dir)
+    if trip.map is not None:
+        shutil.copyfile(trip.map, out_dir / "map.geojson")
+    return find_trip(out_dir)

@@ -80,7 +80,9 @@ class PtyGps:
 
 class GpsPlayer(threading.Thread):
     """Writes the schedule's sentences into the pty at t0 + offset (t0 from ``start``,
-    a callable returning the playback's start time on the wall clock)."""
+    a callable returning the playback's start time on the wall clock). ``played`` keeps
+    (wall-clock time the write completed, sentence) of every line written: the times the
+    daemon's reader saw them at, however late a loaded machine made them."""
 
     def __init__(self, pty: PtyGps, schedule: list[tuple[float, str]], start: Callable[[], float]):
         super().__init__(name="gps-player", daemon=True)
@@ -90,6 +92,7 @@ class GpsPlayer(threading.Thread):
         self.written = 0
         self.failed = 0
         self.lateness: list[float] = []
+        self.played: list[tuple[float, str]] = []
         self._halt = threading.Event()
 
     def run(self) -> None:
@@ -106,6 +109,7 @@ class GpsPlayer(threading.Thread):
                     return
             self.lateness.append(time.time() - due)
             if self.pty.write_line(text):
+                self.played.append((time.time(), text))
                 self.written += 1
             else:
                 self.failed += 1

@@ -1,10 +1,12 @@
 """The CAN side of the harness: players that put a trip's frames on the bus at the recorded
 pace (a python-can bus, a raw AF_CAN socket), and the observer that stamps what canplayer
-sends."""
+sends. Each knows the wall-clock time every frame actually went out: on a loaded machine
+that is not the recorded pace, and it is what the daemon stamped the frame with."""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import socket
 import struct
 import threading
@@ -79,7 +81,8 @@ class FrameObserver(threading.Thread):
 
 class PythonCanPlayer(threading.Thread):
     """Plays a FrameBatch at its recorded pace through a python-can bus (for interfaces
-    canplayer cannot reach, such as udp_multicast on a host without CAN)."""
+    canplayer cannot reach, such as udp_multicast on a host without CAN). ``sent_at[i]``
+    is the wall-clock time frame i was sent (NaN if it was not)."""
 
     def __init__(self, frames, interface: str, channel: str):
         super().__init__(name="python-can-player", daemon=True)
@@ -90,6 +93,7 @@ class PythonCanPlayer(threading.Thread):
         self.t0: float | None = None
         self.sent = 0
         self.errors = 0
+        self.sent_at = [math.nan] * len(frames)
         self._halt = threading.Event()
 
     def run(self) -> None:
@@ -117,6 +121,7 @@ class PythonCanPlayer(threading.Thread):
                     )
                     try:
                         bus.send(msg)
+                        self.sent_at[i] = time.time()
                         self.sent += 1
                     except Exception:  # noqa: BLE001 - counted; the play goes on
                         self.errors += 1

@@ -1,13 +1,13 @@
 """The harness's trip mode: a trip through the live daemon, checked against the replay.
 
 Brings the vcans up where it may, starts the daemon (``parkagent run --channel vcan0
---gps-device <pty> ...``), computes the offline replay of the same trip while the daemon
-loads, and once the daemon says "ready", plays ``radar.log`` with ``canplayer -I radar.log
-vcan0=can0`` (or a python-can player on another interface) and ``gps.nmea`` through a
-pseudo-terminal at the recorded pace: each line (host prefix stripped: the daemon stamps it
-again) is written at its recorded host time relative to the first radar frame, as observed
-on vcan0 by the harness's own socket. Then SIGTERM, the spool is read and the stalls
-compared with the offline replay (compare.py).
+--gps-device <pty> ...``) and, once it says "ready", plays ``radar.log`` with ``canplayer
+-I radar.log vcan0=can0`` (or a python-can player on another interface) and ``gps.nmea``
+through a pseudo-terminal at the recorded pace: each line (host prefix stripped: the
+daemon stamps it again) is written at its recorded host time relative to the first radar
+frame, as observed on the bus by the harness's own socket. It waits until the daemon's
+stats show every frame and NMEA line handled, sends SIGTERM, reads the spool and compares
+its messages with the replay of the trip as played (compare.py says why that one).
 
 Several buses. Where the trip's vehicle file names its sensors' channels (Toyota's or the
 Mando radars' buses, docs/vehicles/), each bus gets a vcan of its own (``channel`` and the
@@ -34,6 +34,7 @@ from agent.lab.harness.files import (
     radar_frames,
     slice_trip,
     stretch_trip,
+    write_as_played,
 )
 from agent.lab.harness.gps import GpsPlayer, PtyGps
 from agent.lab.harness.players import FrameObserver, PythonCanPlayer
@@ -55,7 +56,9 @@ def run_trip(
 ) -> Report:
     """Plays the trip (its first ``first_s`` seconds; at ``rate``, see files.py) on
     ``channel`` through the live daemon and returns the comparison with the replay."""
+    from agent.car.radar.profile import load_radars
     from agent.car.trip import find_trip
+    from agent.model.vehicle import load_vehicle
 
     log = log or (lambda s: print(f"harness: {s}", file=sys.stderr, flush=True))
     t_begin = time.monotonic()
@@ -63,15 +66,12 @@ def run_trip(
     if original.radar.suffix != ".log":
         raise InputError(original.radar, "the harness plays candump -L logs (radar.log)")
     socketcan = interface == "socketcan"
-    canplayer_path = None
-    from agent.car.radar.profile import load_radars
-    from agent.model.vehicle import load_vehicle
-
     vehicle = load_vehicle(original.vehicle)
     radars = load_radars(vehicle.radar, vehicle.sensors)
     named = [b.channel for b in radars.buses if b.channel is not None]
     # The vehicle's buses, each on a vcan of its own (vcan0, vcan1...), or the one bus.
     buses = bus_interfaces(channel, named) if named else {None: channel}
+    canplayer_path = None
     if socketcan:
         canplayer_path = find_canplayer()
         for iface in buses.values():
@@ -90,39 +90,22 @@ def run_trip(
     pty = PtyGps(workdir / "gps")
     state = workdir / "state"
     stats_path = workdir / "stats.json"
-    # The trip ends with SIGTERM, as the offline replay's input ends: the GPS-loss rule
-    # (which closes a segment 3 s after the last fix) is not to race the harness's wait for
-    # the last frames; a GPS outage inside a trip still cuts the segment (segmenter).
+    # The trip ends with SIGTERM, as the replay's input ends: the GPS-loss rule (which
+    # closes a segment 3 s after the last fix) is not to race the harness's wait for the
+    # last frames; a GPS outage inside a trip still cuts the segment (segmenter).
     channel_args = [f"{n}={i}" for n, i in buses.items()] if named else [channel]
     daemon = DaemonProcess(
         daemon_argv(channel_args, pty.link, state, trip.vehicle, trip.map, stats_path,
                     interface, extra=["--gps-loss", "60"]),
         echo=echo,
     )  # fmt: skip
-    observer = player = gps_player = canplayer = None
+    observers: dict[str, FrameObserver] = {}
+    player = gps_player = canplayer = None
     try:
         log(f"starting the daemon: {' '.join(daemon.argv[1:])}")
         daemon.start()
-        # The offline replay runs while the daemon loads (minutes in the test VM).
-        t_off = time.monotonic()
-        offline = offline_replay(trip)
-        log(
-            f"offline replay: {len(offline['messages'])} messages in "
-            f"{time.monotonic() - t_off:.1f} s"
-        )
         frames = radar_frames(trip.radar)
-        import numpy as np
-
-        from agent.car.pipeline import FrontEnd
-        from agent.model.vehicle import load_vehicle
-
-        setup = FrontEnd(load_vehicle(trip.vehicle)).radars
-        expected = 0
-        names = frames.channel_names()
-        for bus in setup.buses:
-            on_bus = np.ones(len(frames), bool) if bus.channel is None else names == bus.channel
-            wanted = np.isin(frames.can_id, np.asarray(bus.can_ids(), np.uint32))
-            expected += int((on_bus & wanted).sum())
+        expected = _expected_frames(frames, trip.vehicle)
         schedule = gps_schedule(trip.gps, float(frames.t[0]))
         left = timeout_s - (time.monotonic() - t_begin)
         if not daemon.wait_ready(left):
@@ -131,12 +114,15 @@ def run_trip(
             )
         log(f"daemon ready after {time.monotonic() - t_begin:.1f} s; playing at rate {rate}")
         t_play = time.monotonic()
+        # The bus of the log's first frame: its first frame on the wire is t0.
+        t0_iface = buses.get(str(frames.channel_names()[0]) if named else None, channel)
         if socketcan:
-            # The bus of the log's first frame: its first frame on the wire is t0.
-            first = str(frames.channel_names()[0]) if named else None
-            observer = FrameObserver(buses.get(first, channel), fd=radars.needs_fd)
-            observer.start()
-            gps_player = GpsPlayer(pty, schedule, observer.wait_t0)
+            # One observer per bus, started before canplayer: each sees every frame sent
+            # there, in order.
+            for iface in buses.values():
+                observers[iface] = FrameObserver(iface, fd=radars.needs_fd)
+                observers[iface].start()
+            gps_player = GpsPlayer(pty, schedule, observers[t0_iface].wait_t0)
             gps_player.start()
             if named:
                 maps = [f"{i}={n}" for n, i in buses.items()]
@@ -163,9 +149,8 @@ def run_trip(
             player.start()
             player.join()
         gps_player.join(timeout=max(5.0, schedule[-1][0] + 30.0 if schedule else 5.0))
-        play_s = time.monotonic() - t_play
-        log(f"played in {play_s:.1f} s; waiting for the daemon to take it all in")
-        wait_taken_in(daemon, expected, timeout_s=120.0)
+        log(f"played in {time.monotonic() - t_play:.1f} s; waiting for the daemon to take it in")
+        wait_taken_in(daemon, expected, timeout_s=120.0, gps_lines=gps_player.written)
         before_stop = daemon.stats() or {}
         t_stop = time.monotonic()
         rc = daemon.terminate(timeout_s=max(60.0, timeout_s - (time.monotonic() - t_begin)))
@@ -174,26 +159,77 @@ def run_trip(
         from agent.car.sinks.spool import read_spool
         from agent.model.errors import SkipCounter
 
-        spool_skips = SkipCounter()
-        live = read_spool(state / "spool", spool_skips) if (state / "spool").is_dir() else []
-        start_t0 = player.t0 if player is not None else None
-        timing = play_timing(observer, frames, gps_player, offline, final, start_t0)
-        report = trip_report(
-            original, trip, rate, offline, live, final, rc, expected, len(frames), timing,
-            gps_player, daemon,
+        live = read_spool(state / "spool", SkipCounter()) if (state / "spool").is_dir() else []
+        if player is not None:
+            t0_live, times, estimated = player.t0, player.sent_at, []
+        else:
+            # (None: canplayer sent nothing; the report then says what is missing)
+            t0_live = observers[t0_iface].t0 or time.time()
+            times, estimated = _observed_times(frames, t0_live, buses, observers, log)
+        played = write_as_played(trip, frames, times, gps_player.played, workdir / "played")
+        t_off = time.monotonic()
+        offline = offline_replay(played)
+        log(f"replay as played: {len(offline['messages'])} messages in "
+            f"{time.monotonic() - t_off:.1f} s")  # fmt: skip
+        timing = play_timing(frames, times, t0_live, estimated, gps_player, offline, final)
+        if observers:
+            timing["radar_frames_seen"] = sum(len(o.stamps) for o in observers.values())
+            timing["observer_drops"] = sum(o.dropped for o in observers.values())
+        return trip_report(
+            original, played, rate, offline, live, final, rc, expected, len(frames), timing,
+            gps_player,
         )  # fmt: skip
-        return report
     finally:
         for t in (gps_player, player):
             if t is not None:
                 t.stop()
         if canplayer is not None and canplayer.poll() is None:
             canplayer.kill()
-        if observer is not None:
-            observer.stop()
+        for o in observers.values():
+            o.stop()
         daemon.kill()
         pty.close()
         if not keep and not work:
             shutil.rmtree(workdir, ignore_errors=True)
         elif keep:
             log(f"kept {workdir}")
+
+
+def _expected_frames(frames, vehicle_file: Path) -> int:
+    """The frames of the log the daemon's readers take: its radar profile's ids, per bus."""
+    import numpy as np
+
+    from agent.car.pipeline import FrontEnd
+    from agent.model.vehicle import load_vehicle
+
+    setup = FrontEnd(load_vehicle(vehicle_file)).radars
+    expected = 0
+    names = frames.channel_names()
+    for bus in setup.buses:
+        on_bus = np.ones(len(frames), bool) if bus.channel is None else names == bus.channel
+        wanted = np.isin(frames.can_id, np.asarray(bus.can_ids(), np.uint32))
+        expected += int((on_bus & wanted).sum())
+    return expected
+
+
+def _observed_times(frames, t0_live: float, buses: dict, observers: dict, log):
+    """The kernel receive time of every frame canplayer sent, from the observers: the k-th
+    frame seen on a bus is the k-th frame of the log on it (canplayer sends in file order,
+    the kernel delivers in order). Where a bus's count does not match (a frame dropped on
+    the way, a line canplayer and the reader read differently) its frames keep the recorded
+    pace, and the lateness measured there is returned to be allowed for."""
+    import numpy as np
+
+    times = t0_live + (frames.t - frames.t[0])
+    estimated: list[float] = []
+    names = frames.channel_names()
+    for name, iface in buses.items():
+        idx = np.flatnonzero(names == name) if name is not None else np.arange(len(frames))
+        stamps = np.asarray(observers[iface].stamps, float)
+        if len(stamps) == len(idx) and observers[iface].dropped == 0:
+            times[idx] = stamps
+            continue
+        log(f"{iface}: {len(stamps)} frames seen of {len(idx)} played: replayed at the pace")
+        n = min(len(stamps), len(idx))
+        estimated += (stamps[:n] - times[idx[:n]]).tolist()
+    return times, estimated
