@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import re
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,20 @@ from agent.model.errors import SkipCounter
 REPO = Path(__file__).resolve().parents[1]
 PILOT = REPO / "replay_logs" / "pilot"
 CANDUMP = re.compile(r"^\(\d+\.\d{6}\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
+
+
+def wait_recorded(out: Path, frames: int, lines: int, timeout_s: float) -> None:
+    """Until radar.log and gps.nmea hold this many complete lines (the recorder flushes
+    what it writes), or the time is up (the assertions below then say what is missing)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            got = [(out / n).read_bytes().count(b"\n") for n in ("radar.log", "gps.nmea")]
+        except FileNotFoundError:
+            got = [0, 0]
+        if got[0] >= frames and got[1] >= lines:
+            return
+        time.sleep(0.1)
 
 
 def test_record_then_replay_reads_it_back(tmp_path, monkeypatch):
@@ -47,6 +62,9 @@ def test_record_then_replay_reads_it_back(tmp_path, monkeypatch):
         player.join(60)
         gps.join(30)
         assert player.errors == 0 and gps.failed == 0
+        # Sent is not yet received: on a loaded machine the last datagrams and lines can
+        # still be on their way to the recorder. Stop it once its files hold them all.
+        wait_recorded(out, len(frames), len(schedule), timeout_s=30.0)
         assert rec.terminate(30) == 0, rec.tail()
     finally:
         rec.kill()
