@@ -78,7 +78,6 @@ def test_gps_loss_replug_error_frames_and_sigterm_mid_segment(tmp_path, monkeypa
     trip = slice_trip(PILOT, tmp_path / "trip", 16.0)
     frames = radar_frames(trip / "radar.log")
     schedule = gps_schedule(trip / "gps.nmea", float(frames.t[0]))
-    fixes = read_nmea_log(trip / "gps.nmea", SkipCounter())
     chan, can_config = private_udp_multicast()
     monkeypatch.setenv("CAN_CONFIG", can_config)  # this process and the daemons
     pty = PtyGps(tmp_path / "gps")
@@ -146,9 +145,13 @@ def test_gps_loss_replug_error_frames_and_sigterm_mid_segment(tmp_path, monkeypa
     assert set(seen) == {s["id"] for m in msgs for s in m["stalls"]}
     last = {s["id"]: s["occupied"] for m in msgs for s in m["stalls"]}  # the newer one wins
     assert all(seen[sid]["p_at_last_seen"] >= 0.5 for sid, occ in last.items() if occ)
-    rel_host = fixes.t_host - frames.t[0]
     # Message 1 ends at the last fix before the unplug; message 2 starts after the replug
-    # and runs up to the last fix written before SIGTERM: nothing of it was lost.
+    # and runs up to the last fix written before SIGTERM: nothing of it was lost. "Before"
+    # by when each line was written, not when it was due: a loaded machine writes late.
+    played = tmp_path / "played.nmea"
+    played.write_text("".join(f"({t:.6f}) {text}\n" for t, text in gps.played))
+    fixes = read_nmea_log(played, SkipCounter())
+    rel_host = fixes.t_host - t0
     last_before_unplug = fixes.t_utc[rel_host < t_unplug].max()
     last_before_term = fixes.t_utc[rel_host < t_term - 0.2].max()
     assert abs(msgs[0]["segment"]["t_end"] - last_before_unplug) < 0.5
