@@ -1,7 +1,8 @@
 """The CAN side of the harness: players that put a trip's frames on the bus at the recorded
 pace (a python-can bus, a raw AF_CAN socket), and the observer that stamps what canplayer
-sends. Each knows the wall-clock time every frame actually went out: on a loaded machine
-that is not the recorded pace, and it is what the daemon stamped the frame with."""
+sends. The python-can player and the observer know the wall-clock time every frame
+actually went out: on a loaded machine that is not the recorded pace, and it is what the
+daemon stamped the frame with (trip_mode replays the trip with those times)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ import time
 
 class FrameObserver(threading.Thread):
     """The harness's own raw socket on the channel (no filter): the kernel receive time of
-    every frame canplayer sends. The first one fixes the playback's start (t0); the rest
-    give canplayer's timing error against the log."""
+    every frame canplayer sends. The first one fixes the playback's start (t0); all of them
+    are the times the trip as played gets, and canplayer's timing error against the log."""
 
     def __init__(self, channel: str, fd: bool = False):
         # (imported here: numpy, which `parkagent --help` does not need)
