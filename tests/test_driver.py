@@ -14,7 +14,7 @@ from agent.car.gps.nmea import host_time
 from agent.car.io.canlog import read_can_log
 from agent.car.pipeline import FrontEnd
 from agent.car.replay import drive, trip_events
-from agent.cli.harness import radar_frames
+from agent.lab.harness.files import radar_frames
 from agent.model.errors import SkipCounter
 from agent.model.vehicle import load_vehicle
 

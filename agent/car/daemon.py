@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.car.can_frames import FrameBatch
+from agent.car.detect import margins
 from agent.car.driver import RADAR_IDLE_S, Driver
 from agent.car.pipeline import FrontEnd, SegmentProcessor
 from agent.car.points import Segment
@@ -147,6 +148,9 @@ class Daemon:
     # -- the main loop ------------------------------------------------------------------
 
     def run(self) -> int:
+        # scikit-learn is imported at the first SVM fit: here, before "ready", so that the
+        # first message does not carry the ~1 s import (nor the main loop its GIL stall)
+        margins.preload()
         self._worker.start()
         for r in self.p.readers:
             r.start()
