@@ -237,28 +237,26 @@ class Driver:
         """Pushes the steps of frames that are due, each after the fixes that go ahead of
         it; ``free``: the GPS is not waited for (lost, or the end)."""
         out: list[Segment] = []
-        while self._frames:
-            first = self._frames[0]
-            first_step = self._step(float(first.t[0]))
-            if not free and self._heard <= float(first.t[0]) + GPS_LEAD_S:
-                break  # not even the first frame's GPS is in yet
+        if self._frames:
+            held = FrameBatch.concat(self._frames) if len(self._frames) > 1 else self._frames[0]
             idle = self._radar_idle()
-            if not (free or idle) and self._newest_step == first_step:
-                break  # the step is still being received
-            held = FrameBatch.concat(self._frames) if len(self._frames) > 1 else first
+            # The steps' bounds once for all that is held (a replay hands over a log
+            # batch of many seconds at a time): [starts[k], ends[k]) is step k's frames.
             step = np.floor((held.t - self._t0) / STEP_S)
-            change = np.flatnonzero(step[1:] != step[:-1])
-            end = int(change[0]) + 1 if change.size else len(held)
-            if end == len(held) and not (free or idle):
-                self._frames = [held]
-                break
-            t_last = float(held.t[end - 1])
-            if not free and self._heard <= t_last + GPS_LEAD_S:
-                self._frames = [held]
-                break
-            out += self._push_fixes_until(t_last + GPS_LEAD_S)
-            out += self.front.push_frames(held.take(slice(0, end)))
-            rest = held.take(slice(end, None))
+            ends = np.append(np.flatnonzero(step[1:] != step[:-1]) + 1, len(held))
+            done = 0
+            for end in ends.tolist():
+                if not (free or idle) and (
+                    end == len(held) or int(step[done]) == self._newest_step
+                ):
+                    break  # the newest step is still being received
+                t_last = float(held.t[end - 1])
+                if not free and self._heard <= t_last + GPS_LEAD_S:
+                    break  # its GPS is not in yet
+                out += self._push_fixes_until(t_last + GPS_LEAD_S)
+                out += self.front.push_frames(held.take(slice(done, end)))
+                done = end
+            rest = held if done == 0 else held.take(slice(done, None))
             self._frames = [rest] if len(rest) else []
         if not self._frames and (final or free or self._radar_idle()):
             # No frame waits for these fixes.
