@@ -43,7 +43,7 @@ from urllib.parse import urlsplit
 
 from agent.backend.store import FusionStore
 from agent.model import auth
-from agent.model.belief import BeliefMap
+from agent.model.belief import Belief, BeliefMap
 from agent.model.bounds import MAX_RECORD_BYTES, frame_records, starts_map, unpack_record
 from agent.model.errors import InputError
 from agent.model.messages import validate_message
@@ -124,8 +124,6 @@ class Ingestor:
 
     def restore(self) -> int:
         """Loads the beliefs and their recent history from the database (after a start)."""
-        from agent.model.belief import Belief
-
         n = 0
         for sid, p, t, nobs, last_judged, _, _ in self.store.beliefs():
             b = Belief(

@@ -32,14 +32,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.backend.freespace import FreeQuery, rank_free
+from agent.backend.http import MapServer
 from agent.backend.ingest import DEFAULT_RCVBUF, KINDS, DatagramSource, Ingestor, SpoolReader
 from agent.backend.mapview import BeliefTable, ChangeLog, MapGeometry, view_doc
+from agent.backend.mqtt import MqttSource
 from agent.backend.store import FusionStore, open_reader, read_beliefs, read_counters
 from agent.model import auth
 from agent.model.belief import BeliefMap, StallModel
 from agent.model.calibration import Calibration
 from agent.model.errors import InputError
 from agent.model.geojson import build_geojson, dumps, write_geojson
+from agent.model.sdnotify import Notifier
+from agent.model.state import default_state_dir
 
 
 @dataclass
@@ -125,13 +129,9 @@ class FusionService:
             for spec in cfg.unix:
                 self.sources.append(self._source("unix", spec))
             for i, url in enumerate(cfg.mqtt):
-                from agent.backend.mqtt import MqttSource
-
                 cid = cfg.mqtt_client_id + (f"-{i}" if i else "")
                 self.sources.append(MqttSource(url, client_id=cid))
             if cfg.http:
-                from agent.backend.http import MapServer
-
                 try:
                     self.http = MapServer(cfg.http, self)
                 except ValueError as e:
@@ -365,8 +365,6 @@ class FusionService:
     def run(self, once: bool = False, ready_out=None) -> int:
         """Serves until SIGTERM / SIGINT; ``once``: reads the spool directories, writes the
         map and returns (a batch import)."""
-        from agent.model.sdnotify import Notifier
-
         if once:
             n = self.ingest_spool()
             self._update_latest()
@@ -454,6 +452,4 @@ class FusionService:
 
 
 def default_db_path() -> Path:
-    from agent.model.state import default_state_dir
-
     return default_state_dir() / "fusion.sqlite"

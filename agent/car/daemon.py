@@ -47,6 +47,8 @@ from pathlib import Path
 from agent.car.can_frames import FrameBatch
 from agent.car.detect import margins
 from agent.car.driver import RADAR_IDLE_S, Driver
+from agent.car.interfaces.opening import first_open_error, first_open_failures
+from agent.car.interfaces.socketcan import CAN_MTU, mtu_of
 from agent.car.pipeline import FrontEnd, SegmentProcessor
 from agent.car.points import Segment
 from agent.car.segmenter import GPS_LOSS_S
@@ -155,8 +157,6 @@ class Daemon:
         for r in self.p.readers:
             r.start()
         if self.require_open:
-            from agent.car.interfaces.opening import first_open_error, first_open_failures
-
             failed = first_open_failures(self.p.readers, self._stop)
             if failed:
                 self._abandon()
@@ -206,15 +206,13 @@ class Daemon:
                 return
             time.sleep(0.02)
         for r in cans:
-            if getattr(r, "fd", False) and getattr(r, "interface", "") == "socketcan":
-                from agent.car.interfaces.socketcan import CAN_MTU, mtu_of
-
-                if mtu_of(r.channel) == CAN_MTU:
-                    self.log(
-                        f"parkagent: warning: {r.channel} carries classic CAN only (MTU 16) "
-                        "but the radar sends CAN FD frames: none will arrive; bring it up "
-                        f"as CAN FD (ip link set {r.channel} mtu 72, or type can ... fd on)"
-                    )
+            fd_socketcan = getattr(r, "fd", False) and getattr(r, "interface", "") == "socketcan"
+            if fd_socketcan and mtu_of(r.channel) == CAN_MTU:
+                self.log(
+                    f"parkagent: warning: {r.channel} carries classic CAN only (MTU 16) "
+                    "but the radar sends CAN FD frames: none will arrive; bring it up "
+                    f"as CAN FD (ip link set {r.channel} mtu 72, or type can ... fd on)"
+                )
             buf = getattr(r, "rcvbuf_bytes", None)
             if buf is not None and buf < SMALL_RCVBUF:
                 # Without CAP_NET_ADMIN (the systemd unit drops it) the socket gets at most

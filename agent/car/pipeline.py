@@ -22,11 +22,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent.car.can_frames import FrameBatch
+from agent.car.detect.memory import RegistrationMemory
+from agent.car.detect.params import DetectParams
 from agent.car.geo.clock import ClockSync
 from agent.car.geo.pose import PoseTrack
 from agent.car.geo.transform import sensor_to_vehicle, vehicle_to_world
 from agent.car.gps.fixes import Fixes
 from agent.car.gps.nmea import NmeaParser
+from agent.car.message import build_message
 from agent.car.points import ProjectedPoints, Segment
 from agent.car.radar.decoder import BusDecoders
 from agent.car.radar.detections import Detections
@@ -299,8 +302,6 @@ class SegmentProcessor:
         seq_source: Callable[[], int] | None = None,
         mean_shift=None,
     ):
-        from agent.car.detect.params import DetectParams
-
         self.vehicle = vehicle
         self.mean_shift = mean_shift  # the clustering to run (None: the detector's own)
         self.stall_map = stall_map  # agent.model.stallmap.StallMap in lon/lat, or None
@@ -312,8 +313,6 @@ class SegmentProcessor:
         self._map_epsg = None
         # What one segment's registration and judgement leave for the next (the GPS bias,
         # the stalls seen, the pitch aliases left open): agent.car.detect.memory.
-        from agent.car.detect.memory import RegistrationMemory
-
         self.memory = RegistrationMemory()
 
     def process(self, segment: Segment, projection: UtmProjection) -> dict:
@@ -321,8 +320,8 @@ class SegmentProcessor:
 
     def process_with_result(self, segment: Segment, projection: UtmProjection):
         """As process(), also returning the detector's result (plots and studies want it)."""
+        # (c) here: the bench (agent.lab.bench.stage_times) swaps occupancy.detect_segment
         from agent.car.detect.occupancy import detect_segment
-        from agent.car.message import build_message
 
         map_utm = self._stall_map_utm(projection)
         priors = self.memory.priors_for(segment, self.detect_params.registration)

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.car.can_frames import FrameBatch
+from agent.car.can_frames import CAN_EFF_FLAG, FrameBatch
 from agent.car.driver import Driver
 from agent.car.driver import fixes_time_key as fixes_time_key  # the lab's live-load bench
 from agent.car.gps.nmea import host_time
-from agent.car.io.canlog import read_can_log
+from agent.car.io.canlog import R_DAMAGED, R_EMPTY, R_ERROR, R_REMOTE, R_UNREADABLE, read_can_log
 from agent.car.io.nmealog import iter_nmea_lines
 from agent.car.pipeline import Pipeline
 from agent.car.points import Segment
@@ -202,8 +202,6 @@ def _near_the_gps(batch: FrameBatch, key: np.ndarray, skips: SkipCounter) -> Fra
 def no_frames_error(path, skips: SkipCounter) -> InputError:
     """A radar log with no frame in it: empty, or every line damaged. Fatal, since nothing
     the trip could say would be true (a trip with no detections reports no stall)."""
-    from agent.car.io.canlog import R_DAMAGED, R_EMPTY, R_ERROR, R_REMOTE, R_UNREADABLE
-
     mine = SkipCounter()  # the radar log's own skips, not the map's or the NMEA log's
     for reason in (R_DAMAGED, R_ERROR, R_REMOTE, R_UNREADABLE):
         if skips.counts.get(reason):
@@ -228,7 +226,6 @@ def no_frames_error(path, skips: SkipCounter) -> InputError:
 def not_radar_error(path, frames: int, seen_ids: set[int], vehicle, profile) -> InputError:
     """Frames, but none with an id of the vehicle file's radar: the wrong log, or the wrong
     profile or sensor ids in the vehicle file."""
-    from agent.car.can_frames import CAN_EFF_FLAG
 
     def fmt(i: int) -> str:
         return f"{i & ~CAN_EFF_FLAG:08X}" if i & CAN_EFF_FLAG else f"{i:03X}"

@@ -8,6 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from agent.model.auth import load_keys, sign
 from agent.model.errors import InputError
 
 
@@ -15,8 +16,6 @@ def message_signer(key_file: str | Path, vehicle_id: str) -> Callable[[dict], di
     """The HMAC signer for this vehicle's messages, from a key file in the fusion service's
     format (agent/model/auth.py): the entry under the vehicle's own id. A key file without
     it is refused at start rather than sending messages the service would reject."""
-    from agent.model.auth import load_keys, sign
-
     keys = load_keys(key_file)
     if vehicle_id not in keys:
         raise InputError(

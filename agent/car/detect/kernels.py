@@ -22,6 +22,7 @@ def _load():
     if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
         return None
     try:
+        # (b) here: the C extension is optional (built only where there is a compiler)
         from agent.car.detect import _kernels
     except ImportError:
         return None

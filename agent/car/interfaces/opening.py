@@ -10,6 +10,8 @@ from __future__ import annotations
 import threading
 import time
 
+from agent.model.errors import InputError
+
 # Long enough for the first open on a loaded machine (python-can's import is inside it);
 # a device that is there opens in milliseconds, one that is not fails as fast.
 FIRST_OPEN_TIMEOUT_S = 60.0
@@ -54,8 +56,6 @@ def first_open_failures(
 def first_open_error(failed: list[tuple[str, str]]):
     """The InputError (exit status 2) for ``first_open_failures``' list, named by the first
     device that failed."""
-    from agent.model.errors import InputError
-
     first, *rest = failed
     text = f"cannot open: {first[1]}" + "".join(f"; {d}: cannot open: {e}" for d, e in rest)
     return InputError(first[0], text + " (--wait keeps retrying until it opens)")

@@ -45,6 +45,7 @@ from agent.car.can_frames import (
     FrameBatch,
     frame_key,
 )
+from agent.car.io.blfcheck import LimitedReader, safe_length
 from agent.model.errors import InputError, SkipCounter
 
 R_DAMAGED = "damaged candump line"
@@ -264,8 +265,6 @@ def _base_suffix(path: Path) -> str:
 def _blf_reader(can, path: Path, skips: SkipCounter):
     """python-can's BLF reader on the part of the file it reads without hanging or
     inflating a container beyond a limit (agent.car.io.blfcheck); the rest is counted."""
-    from agent.car.io.blfcheck import LimitedReader, safe_length
-
     with _open_binary(path) as f:
         try:
             limit, why = safe_length(f)

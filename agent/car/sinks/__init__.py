@@ -118,6 +118,7 @@ def sinks_from_config(
     spool off (the messages then exist only on the wire). A bad key or target is an
     InputError naming ``where``, so a typo stops the daemon at start, not silently later.
     """
+    # (a) here: the sinks' modules import this package (a cycle at the top)
     from agent.car.sinks.datagram import DEFAULT_MAX_DATAGRAM, open_datagram_sink
     from agent.car.sinks.spool import DEFAULT_FILE_BYTES, DEFAULT_MAX_BYTES, SpoolSink
     from agent.car.sinks.stdout import StdoutSink
