@@ -17,8 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.car.detect.occupancy import SegmentResult
+import agent.lab.sim
+from agent.car.detect.occupancy import SegmentResult, detect_segment
 from agent.car.points import Segment
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.sim.scenes import SceneOptions
+from agent.lab.sim.trip import simulate
+from agent.lab.sim.world import is_vehicle, rect_corners
+from agent.lab.sim.writer import FILES, write_trip
 from agent.lab.truth import Truth, load_truth
 from agent.model.errors import SkipCounter
 from agent.model.stallmap import StallMapUtm, load_stall_map
@@ -103,7 +110,6 @@ class StudyTrip:
         of the replay."""
         if params == self.params:
             return rec.result
-        from agent.car.detect.occupancy import detect_segment
 
         return detect_segment(rec.segment, self.vehicle, self.stall_map, params)
 
@@ -130,16 +136,12 @@ def setting_of_kinds(kinds: list[str]) -> str:
 
 
 def _scene_options(spec: TripSpec):
-    from agent.lab.sim.scenes import SceneOptions
-
     return SceneOptions(seed=spec.seed, stalls=spec.stalls)
 
 
 def _simulator_digest() -> str:
     """A digest of the simulator's source: a cached trip from another simulator is stale."""
     import hashlib
-
-    import agent.lab.sim
 
     h = hashlib.sha256()
     for f in sorted(Path(agent.lab.sim.__file__).parent.glob("*.py")):
@@ -159,9 +161,6 @@ def _cache_key(spec: TripSpec) -> dict:
 def simulate_spec(spec: TripSpec, out_dir: Path):
     """Simulates the trip in memory and writes its directory unless an identical one is
     already there (same scene, seed, options and simulator version). Returns SimResult."""
-    from agent.lab.sim.trip import simulate
-    from agent.lab.sim.writer import FILES, write_trip
-
     res = simulate(spec.scene, _scene_options(spec))
     key_file = out_dir / ".study-key.json"
     key = _cache_key(spec)
@@ -177,8 +176,6 @@ def simulate_spec(spec: TripSpec, out_dir: Path):
 
 
 def cars_from_scene(scene) -> CarTruth:
-    from agent.lab.sim.world import is_vehicle, rect_corners
-
     o = scene.objects
     sel = np.flatnonzero(is_vehicle(o.kind) & (o.stall >= 0))  # motorcycles, trucks too
     corners = rect_corners(
@@ -260,9 +257,6 @@ def load_trip(
 ) -> StudyTrip:
     """Replays a trip directory once (keeping each segment and its detector result) and
     gathers its map, truth and, where known, the exact cars and GPS error."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-
     files = find_trip(path)
     t0 = time.monotonic()
     rr = replay_trip(files, keep_results=True, detect_params=detect_params)

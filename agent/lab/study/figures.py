@@ -10,7 +10,8 @@ import numpy as np
 from agent.lab.study import bandwidth as bw_mod
 from agent.lab.study import steps as steps_mod
 from agent.lab.study.data import OFF_STREET, ON_STREET, SETTINGS
-from agent.lab.study.segments import Regression, rates
+from agent.lab.study.scoring import pooled
+from agent.lab.study.segments import Regression, rates, usable
 from agent.lab.study.stepone import METHOD_LABEL, METHODS, RowData, _centres
 
 DPI = 110
@@ -182,8 +183,6 @@ def fig_bandwidth(
 
 
 def fig_steps(results: list[steps_mod.StepsResult], path: Path) -> Path:
-    from agent.lab.study.scoring import pooled
-
     fig = new_figure(11, 4.4)
     axes = fig.subplots(1, 2, sharey=True)
     groups = [r for r in results if any(r.scores.values())]
@@ -276,8 +275,6 @@ def fig_histograms(scores, setting: str, path: Path, fig_no: int, paper_scores=N
 
 
 def fig_regression(scores, reg: Regression, path: Path) -> Path:
-    from agent.lab.study.segments import usable
-
     fig = new_figure(8, 5)
     ax = fig.subplots()
     pts = [s for s in usable(scores) if s.error_rate is not None]

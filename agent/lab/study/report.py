@@ -16,6 +16,7 @@ from agent.lab.study.paper import comparison_rows
 from agent.lab.study.scoring import MIN_SEGMENT_STALLS, mean_rate, pooled
 from agent.lab.study.segments import usable
 from agent.lab.study.stepone import METHOD_LABEL, METHODS, best_paper_method
+from agent.model.atomic import write_atomic
 
 
 def _pct(v: float | None, digits: int = 1) -> str:
@@ -428,7 +429,6 @@ def write_report(R) -> Path:
         _params_section(R),
         "",
     ]
-    from agent.model.atomic import write_atomic
 
     # whole or not at all: a study that fails leaves the last report as it was
     path = out / "report.md"

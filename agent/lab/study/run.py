@@ -7,7 +7,10 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.lab.study import DEFAULT_SEEDS, stepone
+from agent.car.detect.params import DetectParams
+from agent.lab.parallel import default_jobs
+from agent.lab.plot.trip import plot_trip_results
+from agent.lab.study import DEFAULT_SEEDS, figures, stepone
 from agent.lab.study import bandwidth as bw_mod
 from agent.lab.study.data import (
     OFF_STREET,
@@ -16,7 +19,9 @@ from agent.lab.study.data import (
     StudyTrip,
     TripSpec,
 )
+from agent.lab.study.pool import DetectorPool, load_trips
 from agent.lab.study.progress import Progress
+from agent.lab.study.report import write_report
 from agent.lab.study.scoring import SegmentScore, with_bandwidth
 from agent.lab.study.segments import Regression, regress
 from agent.lab.study.steps import StepsResult, run_steps, steps_cost
@@ -73,8 +78,6 @@ class StudyResult:
 def _load_all(
     trip_dirs: list[Path], specs: list[TripSpec], work: Path, params, prog: Progress, jobs: int
 ) -> list[StudyTrip]:
-    from agent.lab.study.pool import load_trips
-
     if trip_dirs:
         tasks = [("dir", str(d), params) for d in trip_dirs]
         names = [str(d) for d in trip_dirs]
@@ -125,12 +128,6 @@ def _run_study(
     trip_picture: bool = True,
     jobs: int | None = None,
 ) -> StudyResult:
-    from agent.car.detect.params import DetectParams
-    from agent.lab.parallel import default_jobs
-    from agent.lab.study import figures
-    from agent.lab.study.pool import DetectorPool
-    from agent.lab.study.report import write_report
-
     prog = progress or Progress()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -245,8 +242,6 @@ def _run_study(
     if trip_picture:
         pic = _picture_trip(test)
         if pic is not None:
-            from agent.lab.plot.trip import plot_trip_results
-
             R.figures["trip"] = plot_trip_results(
                 pic, out_dir / "trip.png", params=R.tuned_params["ours"]
             )

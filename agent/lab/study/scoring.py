@@ -10,8 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.car.detect.occupancy import SegmentResult, StallJudgement
+from agent.car.detect.pathframe import PathFrame
 from agent.lab.evaluate import Counts, evaluate_messages
-from agent.lab.study.data import SegmentRecord, StudyTrip, segment_message
+from agent.lab.study.data import ON_STREET, SegmentRecord, StudyTrip, segment_message
 
 # A segment that observed fewer stalls than this says little about a rate (the lot's
 # U-turn, a stretch past the row's end); the per-segment analyses leave it out.
@@ -116,8 +117,6 @@ def without_void_split(params):
 
 
 def with_bandwidth(params, setting: str, bandwidth_m: float):
-    from agent.lab.study.data import ON_STREET
-
     if setting == ON_STREET:
         cp = dataclasses.replace(params.clustering, bandwidth_parallel_m=bandwidth_m)
     else:
@@ -133,8 +132,6 @@ def one_step_judgement(trip: StudyTrip, rec: SegmentRecord, res: SegmentResult) 
     cluster's centre lies within its extent along the row, on its side of the path and
     within 3 m of its footprint across the row. The stalls judged are the ones the
     detector observed (the same set as the two-step judgement)."""
-    from agent.car.detect.pathframe import PathFrame
-
     smap = trip.stall_map
     if smap is None or not res.stalls:
         return res

@@ -34,6 +34,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from agent.car.detect import clustering
+from agent.car.detect.filters import point_filters, row_filter
+from agent.car.detect.meanshift import mean_shift
+from agent.car.detect.pathframe import PathFrame
+
 METHODS = ("msc", "gmm", "gmm_along", "kmeans", "ours")
 METHOD_LABEL = {
     "msc": "Mean-shift, flat kernel",
@@ -81,8 +86,6 @@ def _relabel(labels: np.ndarray) -> np.ndarray:
 
 
 def cluster_msc(z: np.ndarray, bandwidth_m: float) -> np.ndarray:
-    from agent.car.detect.meanshift import mean_shift
-
     if z.shape[0] == 0:
         return np.empty(0, int)
     labels, _ = mean_shift(z - z.mean(axis=0), bandwidth_m)
@@ -261,10 +264,6 @@ def rows_of_segment(trip, rec, params) -> list[RowData]:
     cars of that side that the segment observed."""
     import dataclasses
 
-    from agent.car.detect import clustering
-    from agent.car.detect.filters import point_filters, row_filter
-    from agent.car.detect.pathframe import PathFrame
-
     seg, res = rec.segment, rec.result
     pts, poses = seg.points, seg.poses
     if trip.stall_map is None or trip.cars is None or len(pts) == 0 or len(poses) < 2:
@@ -361,8 +360,6 @@ def run_methods(row: RowData, params, methods: tuple[str, ...] = METHODS) -> dic
 
 
 def _run_methods(row: RowData, params, methods: tuple[str, ...]) -> dict[str, float]:
-    from agent.car.detect import clustering
-
     z = row.z
     k_max = cap_components(row.stalls)
     tol = 0.5 * row.pitch_m

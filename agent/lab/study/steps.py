@@ -19,7 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from agent.lab.study.data import StudyTrip
-from agent.lab.study.scoring import SegmentScore, one_step_judgement, without_void_split
+from agent.lab.study.scoring import (
+    SegmentScore,
+    one_step_judgement,
+    score_tasks,
+    segment_tasks,
+    without_void_split,
+)
 
 VARIANTS = ("one_paper", "one_ours", "two_paper", "two_ours")
 VARIANT_LABEL = {
@@ -48,8 +54,6 @@ def run_steps(
 ) -> StepsResult:
     """Two detector runs per segment, the paper's (plain mean-shift: ``params_paper`` with
     the void split switched off) and ours; each is judged in one step and in two."""
-    from agent.lab.study.scoring import score_tasks, segment_tasks
-
     mine = [t for t in trips if t.setting == setting]
     scores: dict[str, list[SegmentScore]] = {}
     runs = (
