@@ -57,8 +57,36 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.lab.evaluate import Counts, pct
+from agent.backend.ingest import Ingestor
+from agent.backend.service import stall_model_lookup
+from agent.backend.store import FusionStore
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.evaluate import Counts, evaluate_messages, pct
+from agent.lab.sim.canbus import BusParams, build_frames
 from agent.lab.sim.fleet_options import FleetOptions, add_arguments, options_from_args  # noqa: F401
+from agent.lab.sim.gps_model import GpsParams, simulate_gps
+from agent.lab.sim.probe import probe_vehicle
+from agent.lab.sim.radar_model import RadarParams, RadarSimulator, stalls_passed
+from agent.lab.sim.scenes import DEFAULT_T0, SceneOptions, build_scene, occupancy_intervals
+from agent.lab.sim.stall_truth import settle_truth, stall_axes
+from agent.lab.sim.trip import simulate_to_dir
+from agent.lab.sim.vehicles import CAR_CATALOG, VehicleMix, draw_parked
+from agent.lab.sim.world import KIND_CAR, StaticObjects, is_vehicle
+from agent.lab.sim.writer import write_trip
+from agent.lab.truth import Truth, load_truth
+from agent.model.auth import sign
+from agent.model.belief import BeliefMap
+from agent.model.calibration import (
+    calibration_from_counts,
+    load_calibration,
+    merge_counts,
+    segment_judgements,
+    write_calibration,
+)
+from agent.model.errors import InputError, SkipCounter
+from agent.model.geojson import build_geojson, write_geojson
+from agent.model.stallmap import StallMap, load_stall_map
 
 # Places: scene name, the stalls option (lot: per row; street: total), the kind.
 PLACES = {
@@ -95,18 +123,11 @@ _WORLDS: dict = {}
 
 
 def _default_t0() -> float:
-    from agent.lab.sim.scenes import DEFAULT_T0
-
     return DEFAULT_T0
 
 
 def build_world(place: str, opt: FleetOptions):
     """The place's scene with hours of arrivals and departures (module docstring)."""
-    from agent.lab.sim.scenes import SceneOptions, build_scene, occupancy_intervals
-    from agent.lab.sim.stall_truth import settle_truth, stall_axes
-    from agent.lab.sim.vehicles import CAR_CATALOG, VehicleMix, draw_parked
-    from agent.lab.sim.world import KIND_CAR, StaticObjects, is_vehicle
-
     key = (
         place,
         opt.seed,
@@ -209,9 +230,6 @@ def _room(poly: np.ndarray, cx: float, cy: float, h: float) -> tuple[float, floa
 
 def pass_scene(spec: PassSpec, opt: FleetOptions):
     """The world with this pass's probe car: its trajectory and traffic, the world's stalls."""
-    from agent.lab.sim.probe import probe_vehicle
-    from agent.lab.sim.scenes import SceneOptions, build_scene
-
     world = build_world(spec.place, opt)
     own = build_scene(
         spec.place,
@@ -235,13 +253,6 @@ def pass_scene(spec: PassSpec, opt: FleetOptions):
 def simulate_pass(spec: PassSpec, opt: FleetOptions) -> PassResult:
     """Simulates the pass (radar, CAN bus, GPS as ``agent.lab.sim.trip.simulate`` does), writes
     the trip to a temporary directory and replays it through the pipeline."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-    from agent.lab.sim.canbus import BusParams, build_frames
-    from agent.lab.sim.gps_model import GpsParams, simulate_gps
-    from agent.lab.sim.radar_model import RadarParams, RadarSimulator, stalls_passed
-    from agent.lab.sim.writer import write_trip
-
     t_wall = time.perf_counter()
     scene = pass_scene(spec, opt)
     traj = scene.trajectory
@@ -319,16 +330,6 @@ def _calibration_trip(args: tuple[str, int, bool]) -> tuple[str, dict, dict]:
     """One independent trip of a place's scene (the scene's own random occupancy), evaluated
     against its truth: its counts per kind, and its segments' judgements per kind (for the
     share of misregistered segments and the rates per confidence bin)."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-    from agent.lab.evaluate import evaluate_messages
-    from agent.lab.sim.scenes import SceneOptions
-    from agent.lab.sim.trip import simulate_to_dir
-    from agent.lab.truth import load_truth
-    from agent.model.calibration import segment_judgements
-    from agent.model.errors import SkipCounter
-    from agent.model.stallmap import load_stall_map
-
     place, seed, background = args
     with tempfile.TemporaryDirectory(prefix="parkagent-cal-") as tmp:
         # The scene's own random occupancy and speeds: calibration drives are ordinary
@@ -352,13 +353,6 @@ def _calibration_trip(args: tuple[str, int, bool]) -> tuple[str, dict, dict]:
 
 
 def calibrate(opt: FleetOptions, pool, work: Path):
-    from agent.model.calibration import (
-        calibration_from_counts,
-        load_calibration,
-        merge_counts,
-        write_calibration,
-    )
-
     if opt.calibration is not None:
         return load_calibration(opt.calibration), opt.calibration
     jobs = [
@@ -443,15 +437,6 @@ def fuse_and_score(results: list[PassResult], cal, opt: FleetOptions, work: Path
     """Signs every message with its car's key, ingests it (agent.backend.ingest, SQLite
     store) in the order the passes end, and scores the fused map (module docstring)."""
     import msgpack
-
-    from agent.backend.ingest import Ingestor
-    from agent.backend.service import stall_model_lookup
-    from agent.backend.store import FusionStore
-    from agent.lab.truth import Truth
-    from agent.model.auth import sign
-    from agent.model.belief import BeliefMap
-    from agent.model.geojson import build_geojson, write_geojson
-    from agent.model.stallmap import StallMap
 
     worlds = {p: build_world(p, opt) for p in PLACES}
     stalls = {st.id: st for w in worlds.values() for st in w.stalls}
@@ -772,7 +757,6 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(p)
     p.add_argument("--calibration", metavar="FILE", help="use this calibration file")
     args = p.parse_args(argv)
-    from agent.model.errors import InputError
 
     try:
         return run_from_args(args)

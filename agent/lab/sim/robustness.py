@@ -40,7 +40,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agent.lab.evaluate import Counts, pct
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.evaluate import Counts, evaluate_messages, pct
+from agent.lab.parallel import run_tasks
+from agent.lab.sim.gps_model import GpsParams
+from agent.lab.sim.radar_model import RadarParams
+from agent.lab.sim.scenes import SceneOptions
+from agent.lab.sim.trip import simulate_to_dir
+from agent.lab.truth import load_truth
 from agent.model.vehicle import SensorMount
 
 
@@ -106,15 +114,6 @@ SCENES = ("lot", "angled", "street")
 def run_one(variant: str, scene: str, seed: int, out_dir: Path, background: bool = True) -> Counts:
     """Simulates one trip under the variant into ``out_dir``, replays and evaluates it:
     its stall counts as ``parkagent evaluate`` makes them."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-    from agent.lab.evaluate import evaluate_messages
-    from agent.lab.sim.gps_model import GpsParams
-    from agent.lab.sim.radar_model import RadarParams
-    from agent.lab.sim.scenes import SceneOptions
-    from agent.lab.sim.trip import simulate_to_dir
-    from agent.lab.truth import load_truth
-
     v = VARIANTS[variant]
     simulate_to_dir(
         scene,
@@ -151,8 +150,6 @@ def run(
     background: bool = True,
 ) -> dict[tuple[str, str], Counts]:
     """(variant, scene) -> pooled counts over the seeds."""
-    from agent.lab.parallel import run_tasks
-
     tasks = [
         (v, sc, s, str(root), background)
         for v in variants

@@ -17,6 +17,7 @@ import numpy as np
 
 from agent.car.io.candump import write_candump
 from agent.lab.sim.canbus import Frames
+from agent.model.stallmap import StallMap, write_stall_map
 from agent.model.vehicle import vehicle_to_toml
 
 FILES = ("radar.log", "gps.nmea", "vehicle.toml", "map.geojson", "truth.json", "simulation.json")
@@ -68,20 +69,14 @@ def stall_map_geojson(scene) -> dict:
 
 
 def write_map(path: Path, scene) -> None:
-    try:  # the detection helper's writer, when it is there: one GeoJSON dialect in the repo
-        from agent.model.stallmap import StallMap, write_stall_map
-    except ImportError:
-        write_stall_map = None
-    if write_stall_map is not None:
-        polys = []
-        for st in scene.stalls:
-            lon, lat = scene.proj.inverse(st.polygon_m[:, 0], st.polygon_m[:, 1])
-            polys.append(np.stack([lon, lat], -1))
-        write_stall_map(
-            path, StallMap([s.id for s in scene.stalls], [s.kind for s in scene.stalls], polys)
-        )
-        return
-    path.write_text(json.dumps(stall_map_geojson(scene), indent=1) + "\n", encoding="utf-8")
+    # the detection helper's writer: one GeoJSON dialect in the repo
+    polys = []
+    for st in scene.stalls:
+        lon, lat = scene.proj.inverse(st.polygon_m[:, 0], st.polygon_m[:, 1])
+        polys.append(np.stack([lon, lat], -1))
+    write_stall_map(
+        path, StallMap([s.id for s in scene.stalls], [s.kind for s in scene.stalls], polys)
+    )
 
 
 def truth_doc(scene, passed: list[str]) -> dict:
