@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from agent.car.detect.observed import dense_poses, seen_mask
 from agent.lab.truth import Truth
 
 
@@ -208,8 +209,6 @@ def passed_stalls(poses, vehicle, stall_map_utm) -> frozenset[str]:
     denominator of coverage), from the trip's own poses, for truth files that do not list
     them: a stall counts when its centre or a corner lay inside some sensor's field of
     view and range at some pose. Pure geometry: no occlusion, no detections."""
-    from agent.car.detect.observed import dense_poses, seen_mask
-
     if stall_map_utm is None or not len(stall_map_utm.ids) or len(poses) < 2:
         return frozenset()
     dense = dense_poses(poses)

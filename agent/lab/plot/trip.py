@@ -17,8 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.car.detect.pathframe import PathFrame
 from agent.car.points import Segment
 from agent.car.radar.detections import DYNPROP_CROSSING_MOVING, DYNPROP_MOVING, DYNPROP_ONCOMING
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.truth import load_truth
+from agent.model.atomic import atomic_output
+from agent.model.errors import InputError, SkipCounter
+from agent.model.messages import read_occupancy_messages
+from agent.model.stallmap import load_stall_map
 
 STRIP_M = 90.0  # along-path length of one strip of a long segment
 MAX_PANELS = 10
@@ -97,8 +105,6 @@ def draw(
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch, Polygon
-
-    from agent.car.detect.pathframe import PathFrame
 
     frames = [
         (p, PathFrame.from_poses(p.segment.poses)) for p in panels if len(p.segment.poses) >= 2
@@ -270,8 +276,6 @@ def draw(
 def _save(fig, path: Path) -> None:
     """Written under a temporary name and renamed when complete: a failed plot leaves an
     older picture as it was."""
-    from agent.model.atomic import atomic_output
-
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = path.suffix.lstrip(".").lower() or "png"
     with atomic_output(path) as f:
@@ -345,13 +349,6 @@ def plot_trip(
     """Replays the trip (for its points, and its judgements unless messages are given) and
     draws it (only the ``segment``-th segment, counted from 1, when given). Returns the
     PNG's path and a summary."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-    from agent.lab.truth import load_truth
-    from agent.model.errors import InputError, SkipCounter
-    from agent.model.messages import read_occupancy_messages
-    from agent.model.stallmap import load_stall_map
-
     files = find_trip(trip_dir)
     messages = read_occupancy_messages(messages_path) if messages_path is not None else None
     rr = replay_trip(files, keep_results=True, detect_params=detect_params)
