@@ -26,6 +26,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.car.replay import replay_trip
 from agent.lab.harness.daemon import gps_lines_read
 from agent.lab.harness.files import shift_gps
 
@@ -87,8 +88,6 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def offline_replay(trip, gps_shift_s: float = 0.0, workdir: Path | None = None) -> dict:
-    from agent.car.replay import replay_trip
-
     files = trip
     if gps_shift_s:
         assert workdir is not None

@@ -18,14 +18,12 @@ import re
 import shutil
 from pathlib import Path
 
-from agent.model.errors import InputError
-
-
-def copy_vehicle_file(src: Path, out_dir: Path) -> None:
-    from agent.lab.sim.writer import copy_vehicle_file as copy
-
-    copy(src, out_dir)
-
+from agent.car.can_frames import FrameBatch
+from agent.car.io.candump import write_frames
+from agent.car.io.canlog import read_can_log
+from agent.car.trip import find_trip
+from agent.lab.sim.writer import copy_vehicle_file
+from agent.model.errors import InputError, SkipCounter
 
 _PREFIX = re.compile(r"^\((\d+(?:\.\d+)?)\)\s*(.*)$")
 _SENTENCE = re.compile(r"\$([A-Z]{2})([A-Z]{3}),([^*$]*)\*([0-9A-Fa-f]{2})")
@@ -154,8 +152,6 @@ def median_host_minus_utc(gps_path: Path) -> float:
 def stretch_trip(trip, rate: float, out_dir: Path):
     """A copy of the trip played at ``rate`` (stretched as the module docstring says);
     returns its TripFiles. The radar log must be candump -L (what canplayer plays)."""
-    from agent.car.trip import find_trip
-
     out_dir.mkdir(parents=True, exist_ok=True)
     anchor_host = None
     radar_out = out_dir / "radar.log"
@@ -191,8 +187,6 @@ def stretch_trip(trip, rate: float, out_dir: Path):
 def slice_trip(src: str | Path, dst: str | Path, seconds: float) -> Path:
     """The first ``seconds`` of a trip (from its first radar frame) as a trip directory
     (radar.log and gps.nmea cut, vehicle and map copied)."""
-    from agent.car.trip import find_trip
-
     files = find_trip(src)
     dst = Path(dst)
     dst.mkdir(parents=True, exist_ok=True)
@@ -222,8 +216,6 @@ def slice_trip(src: str | Path, dst: str | Path, seconds: float) -> Path:
 def shift_gps(trip, shift_s: float, out_path: Path):
     """The trip with its NMEA host prefixes shifted by ``shift_s`` (the radar clock shifted
     by -shift_s against the GPS): the sensitivity runs. Returns TripFiles."""
-    from agent.car.trip import find_trip
-
     with open(out_path, "w") as dst:
         for raw in trip.gps.read_text(errors="replace").splitlines():
             th, text = split_prefix(raw)
@@ -252,10 +244,6 @@ def gps_schedule(gps_path: Path, t0_radar: float) -> list[tuple[float, str]]:
 
 def radar_frames(radar_path: Path):
     """The log's frames as one FrameBatch (all of them, in file order)."""
-    from agent.car.can_frames import FrameBatch
-    from agent.car.io.canlog import read_can_log
-    from agent.model.errors import SkipCounter
-
     return FrameBatch.concat(list(read_can_log(radar_path, SkipCounter())))
 
 
@@ -278,9 +266,6 @@ def write_as_played(trip, frames, frame_times, gps_played: list[tuple[float, str
     of this is the replay of what the daemon received, whatever lateness a loaded machine
     gave the players. Returns TripFiles."""
     import numpy as np
-
-    from agent.car.io.candump import write_frames
-    from agent.car.trip import find_trip
 
     out_dir.mkdir(parents=True, exist_ok=True)
     times = np.asarray(frame_times, float)

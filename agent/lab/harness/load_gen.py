@@ -15,6 +15,7 @@ import time
 
 from agent.lab.harness.files import nmea_checksum
 from agent.lab.harness.players import raw_can_id
+from agent.model.projection import UtmProjection
 
 
 def _nmea_line(body: str) -> str:
@@ -52,8 +53,6 @@ class LoadDrive:
     TURN_S = 4.0
 
     def __init__(self, lat0: float = 42.30032, lon0: float = -83.70515):
-        from agent.model.projection import UtmProjection
-
         self.proj = UtmProjection.for_point(lat0, lon0)
         self.x0, self.y0 = self.proj.forward(lat0, lon0)
         import numpy as np

@@ -13,12 +13,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from agent.car.pipeline import FrontEnd
 from agent.lab.harness.compare import Report
 from agent.lab.harness.daemon import DaemonProcess, cpu_seconds, daemon_argv, rss_kb, wait_taken_in
 from agent.lab.harness.gps import PtyGps
 from agent.lab.harness.load_gen import LoadDrive, RawSender, load_frames
 from agent.lab.harness.vcan import VM_HINT, HarnessEnvError, bring_up_vcan, sysfs_attr
 from agent.model.errors import InputError
+from agent.model.vehicle import load_vehicle
 
 
 def run_load(
@@ -32,9 +34,6 @@ def run_load(
     vehicle_file: str | Path | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Report:
-
-    from agent.car.pipeline import FrontEnd
-    from agent.model.vehicle import load_vehicle
 
     log = log or (lambda s: print(f"harness: {s}", file=sys.stderr, flush=True))
     if shutil.which("ip") is None and sysfs_attr(channel, "type") is None:

@@ -13,6 +13,10 @@ import struct
 import threading
 import time
 
+from agent.car.can_frames import CAN_EFF_FLAG, split_key
+from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
+from agent.car.interfaces.socketcan import CANFD_MTU, SO_RCVBUFFORCE
+
 
 class FrameObserver(threading.Thread):
     """The harness's own raw socket on the channel (no filter): the kernel receive time of
@@ -20,10 +24,6 @@ class FrameObserver(threading.Thread):
     are the times the trip as played gets, and canplayer's timing error against the log."""
 
     def __init__(self, channel: str, fd: bool = False):
-        # (imported here: numpy, which `parkagent --help` does not need)
-        from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
-        from agent.car.interfaces.socketcan import CANFD_MTU, SO_RCVBUFFORCE
-
         super().__init__(name=f"observe-{channel}", daemon=True)
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         self.mtu = CANFD_MTU if fd else 16
@@ -43,8 +43,6 @@ class FrameObserver(threading.Thread):
         self._halt = threading.Event()
 
     def run(self) -> None:
-        from agent.car.interfaces.mmsg import SO_RXQ_OVFL, SO_TIMESTAMPNS
-
         anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
         while not self._halt.is_set():
             try:
@@ -100,8 +98,6 @@ class PythonCanPlayer(threading.Thread):
     def run(self) -> None:
         import can
 
-        from agent.car.can_frames import split_key
-
         f = self.frames
         rel = f.t - f.t[0]
         with can.Bus(interface=self.interface, channel=self.channel) as bus:
@@ -140,8 +136,6 @@ class PythonCanPlayer(threading.Thread):
 def raw_can_id(can_id) -> int:
     """struct can_frame's can_id of a FrameBatch id (the same but for ids > 0x7FF that
     lack the flag, which only a 29-bit frame can have)."""
-    from agent.car.can_frames import CAN_EFF_FLAG, split_key
-
     ident, ext = split_key(can_id)
     return ident | CAN_EFF_FLAG if ext else ident
 

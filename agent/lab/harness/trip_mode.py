@@ -26,6 +26,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from agent.car.pipeline import FrontEnd
+from agent.car.radar.profile import load_radars
+from agent.car.sinks.spool import read_spool
+from agent.car.trip import find_trip
 from agent.lab.harness.compare import Report, offline_replay, play_timing, trip_report
 from agent.lab.harness.daemon import DaemonProcess, daemon_argv, wait_taken_in
 from agent.lab.harness.files import (
@@ -39,7 +43,8 @@ from agent.lab.harness.files import (
 from agent.lab.harness.gps import GpsPlayer, PtyGps
 from agent.lab.harness.players import FrameObserver, PythonCanPlayer
 from agent.lab.harness.vcan import bring_up_vcan, bus_interfaces, find_canplayer
-from agent.model.errors import InputError
+from agent.model.errors import InputError, SkipCounter
+from agent.model.vehicle import load_vehicle
 
 
 def run_trip(
@@ -56,10 +61,6 @@ def run_trip(
 ) -> Report:
     """Plays the trip (its first ``first_s`` seconds; at ``rate``, see files.py) on
     ``channel`` through the live daemon and returns the comparison with the replay."""
-    from agent.car.radar.profile import load_radars
-    from agent.car.trip import find_trip
-    from agent.model.vehicle import load_vehicle
-
     log = log or (lambda s: print(f"harness: {s}", file=sys.stderr, flush=True))
     t_begin = time.monotonic()
     original = find_trip(trip_dir)
@@ -156,8 +157,6 @@ def run_trip(
         rc = daemon.terminate(timeout_s=max(60.0, timeout_s - (time.monotonic() - t_begin)))
         log(f"daemon exit {rc} {time.monotonic() - t_stop:.1f} s after SIGTERM")
         final = daemon.stats() or before_stop
-        from agent.car.sinks.spool import read_spool
-        from agent.model.errors import SkipCounter
 
         live = read_spool(state / "spool", SkipCounter()) if (state / "spool").is_dir() else []
         if player is not None:
@@ -198,9 +197,6 @@ def run_trip(
 def _expected_frames(frames, vehicle_file: Path) -> int:
     """The frames of the log the daemon's readers take: its radar profile's ids, per bus."""
     import numpy as np
-
-    from agent.car.pipeline import FrontEnd
-    from agent.model.vehicle import load_vehicle
 
     setup = FrontEnd(load_vehicle(vehicle_file)).radars
     expected = 0

@@ -11,6 +11,8 @@ import socket
 import subprocess
 from pathlib import Path
 
+from agent.car.interfaces.socketcan import CANFD_MTU
+
 VM_HINT = (
     "this kernel has no CAN (vcan): run the harness inside the test VM, e.g. "
     "tests/vcan/run_vm_tests.sh --exec '.venv/bin/python -m agent harness replay_logs/pilot'"
@@ -55,7 +57,6 @@ def bring_up_vcan(channel: str, fd: bool = False) -> str:
         done = "created"
     elif sysfs_attr(channel, "type") != "280":
         raise HarnessEnvError(f"{channel} exists but is not a CAN interface")
-    from agent.car.interfaces.socketcan import CANFD_MTU
 
     if fd and sysfs_attr(channel, "mtu") != str(CANFD_MTU):
         for cmd in (["down"], ["mtu", str(CANFD_MTU)]):
