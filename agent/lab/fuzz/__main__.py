@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--list", action="store_true", help="list the targets and exit")
     args = p.parse_args(argv)
-    try:
+    try:  # (b) here: hypothesis is optional (the test extra); --help works without it
         from agent.lab.fuzz.runner import fuzz
         from agent.lab.fuzz.targets import TARGETS
     except ImportError as e:

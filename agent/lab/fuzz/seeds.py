@@ -17,6 +17,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from agent.car.io.candump import format_candump
+from agent.car.radar.profile import load_profile
+from agent.model.auth import sign
+from agent.model.vehicle import RadarProfileConfig
+
 KEY = b"k" * 32  # the fuzz fleet's one vehicle key
 VEHICLE_ID = "probe-01"
 T0 = 1_715_695_200.0
@@ -64,9 +69,6 @@ def workdir() -> Path:
 @functools.cache
 def profiles() -> dict:
     """name -> RadarProfile: the shipped Conti ARS/SRR one and a generic one."""
-    from agent.car.radar.profile import load_profile
-    from agent.model.vehicle import RadarProfileConfig
-
     dbc = workdir() / "generic.dbc"
     dbc.write_text(GENERIC_DBC)
     return {
@@ -99,8 +101,6 @@ def radar_frames(profile: str) -> tuple[tuple[float, int, bytes], ...]:
 
 @functools.cache
 def candump_text() -> bytes:
-    from agent.car.io.candump import format_candump
-
     fr = radar_frames("conti")
     text = format_candump(
         np.array([f[0] for f in fr]), np.array([f[1] for f in fr]), [f[2] for f in fr]
@@ -289,8 +289,6 @@ def message(seq: int = 1, t_end: float = T0 + 30.0) -> dict:
 
 
 def signed(msg: dict) -> dict:
-    from agent.model.auth import sign
-
     return sign(msg, KEY)
 
 

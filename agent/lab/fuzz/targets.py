@@ -19,10 +19,36 @@ import msgpack
 import numpy as np
 from hypothesis import strategies as st
 
-from agent.car.can_frames import FD_LENGTHS
+from agent.backend.ingest import KINDS, Ingestor, SpoolReader
+from agent.backend.store import FusionStore
+from agent.car.can_frames import FD_LENGTHS, FrameBatch
+from agent.car.config import parse_config
+from agent.car.driver import Driver
+from agent.car.geo.pose import PoseTrack
+from agent.car.gps.nmea import R_INTERNAL, NmeaParser
+from agent.car.interfaces.gpsd import decode_reports, tpv_to_fixes
+from agent.car.io.canlog import read_can_log
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.pipeline import Pipeline
+from agent.car.radar.decoder import RadarDecoder
+from agent.car.radar.detections import Detections
+from agent.car.radar.profile import default_dbc_path, load_dbc, load_profile, load_radars
+from agent.car.segmenter import Segmenter
+from agent.car.sinks.ownmap import OwnMapSink
+from agent.car.sinks.spool import last_spooled_seq, read_spool
+from agent.lab.evaluate import evaluate_messages
 from agent.lab.fuzz import seeds
 from agent.lab.fuzz import strategies as fs
+from agent.lab.truth import parse_truth
+from agent.model.auth import sign
+from agent.model.belief import BeliefMap, Markov, Measurement, StallModel
+from agent.model.bounds import parse_toml
+from agent.model.calibration import Calibration, parse_calibration
 from agent.model.errors import SkipCounter
+from agent.model.messages import iter_messages, validate_message
+from agent.model.projection import UtmProjection
+from agent.model.stallmap import parse_stall_map
+from agent.model.vehicle import RadarProfileConfig, parse_vehicle
 
 
 class Defect(AssertionError):
@@ -86,8 +112,6 @@ def _candump_strategy():
 def check_candump(data) -> None:
     """Both readers of candump text (python-can's behind the line filter, and numpy's):
     the same frames and the same skip counts, whatever the bytes."""
-    from agent.car.io.canlog import read_can_log
-
     if isinstance(data, tuple):  # compressed, then damaged: readers may stop apart
         raw = fs.apply_ops(gzip.compress(data[0], mtime=0), [("flip", 0.7, 3)])
         p = _file(".log.gz", raw)
@@ -113,8 +137,6 @@ def check_candump(data) -> None:
 
 def _log_check(suffix: str):
     def check(data: bytes) -> None:
-        from agent.car.io.canlog import read_can_log
-
         p = _file(suffix, data)
         try:
             frames = _frames(read_can_log(p, SkipCounter()))
@@ -151,10 +173,6 @@ def _radar_strategy(profile: str):
 
 def _radar_check(profile: str):
     def check(data) -> None:
-        from agent.car.can_frames import FrameBatch
-        from agent.car.radar.decoder import RadarDecoder
-        from agent.car.radar.detections import Detections
-
         batches, times, flips = data
         dec = RadarDecoder(seeds.profiles()[profile])
         outs = []
@@ -196,11 +214,6 @@ def _nmea_strategy():
 
 def check_nmea(lines: list[bytes]) -> None:
     """The parser, the log reader (bytes, not UTF-8 maybe) and the pose track after it."""
-    from agent.car.geo.pose import PoseTrack
-    from agent.car.gps.nmea import R_INTERNAL, NmeaParser
-    from agent.car.io.nmealog import read_nmea_log
-    from agent.car.segmenter import Segmenter
-
     p = NmeaParser()
     text = [ln.decode("utf-8", "replace") for ln in lines]
     fixes = [p.feed(text[: len(text) // 2]), p.feed(text[len(text) // 2 :]), p.flush()]
@@ -258,10 +271,6 @@ def _json(v) -> bytes:
 
 
 def check_gpsd(lines: list[bytes]) -> None:
-    from agent.car.geo.pose import PoseTrack
-    from agent.car.interfaces.gpsd import decode_reports, tpv_to_fixes
-    from agent.car.segmenter import Segmenter
-
     reports, bad = decode_reports(lines)
     expect(len(reports) + bad <= len(lines), "more reports than lines")
     fixes = tpv_to_fixes(reports, [seeds.T0 + i for i in range(len(reports))])
@@ -274,9 +283,6 @@ def check_gpsd(lines: list[bytes]) -> None:
 def check_vehicle(text: bytes) -> None:
     from unittest import mock
 
-    from agent.car.radar.profile import load_profile
-    from agent.model.vehicle import RadarProfileConfig, parse_vehicle
-
     _shipped_dbc(None)  # parsed before the patch below
     v = parse_vehicle(text.decode("utf-8", "replace"), "vehicle.toml")
     # The profile's options come from the vehicle file; its DBC path would read any file:
@@ -288,17 +294,11 @@ def check_vehicle(text: bytes) -> None:
 
 def _shipped_dbc(path):
     if "dbc" not in _CAR:
-        from agent.car.radar.profile import default_dbc_path
-        from agent.car.radar.profile import load_dbc as real  # called before the patch
-
-        _CAR["dbc"] = real(default_dbc_path())
+        _CAR["dbc"] = load_dbc(default_dbc_path())  # this module's name: never the patch
     return _CAR["dbc"]
 
 
 def check_config(text: bytes) -> None:
-    from agent.car.config import parse_config
-    from agent.model.bounds import parse_toml
-
     parse_config(parse_toml(text.decode("utf-8", "replace"), "agent.toml"), "agent.toml")
 
 
@@ -352,9 +352,6 @@ _TRUTH_PATHS = [
 
 
 def check_stall_map(text: bytes) -> None:
-    from agent.model.projection import UtmProjection
-    from agent.model.stallmap import parse_stall_map
-
     s = SkipCounter()
     m = parse_stall_map(text.decode("utf-8", "replace"), "map.geojson", s)
     if len(m):
@@ -365,8 +362,6 @@ def check_stall_map(text: bytes) -> None:
 
 
 def check_truth(text: bytes) -> None:
-    from agent.lab.truth import parse_truth
-
     t = parse_truth(text.decode("utf-8", "replace"), "truth.json")
     for sid in list(t.occupied)[:5] + list(t.intervals)[:5]:
         t.occupied_at(sid, seeds.T0, seeds.T0 + 30.0)
@@ -419,8 +414,6 @@ def _message_strategy():
 
 
 def _wire(msg: dict, resign: bool) -> bytes:
-    from agent.model.auth import sign
-
     try:
         if resign:
             msg = sign(msg, seeds.KEY)
@@ -445,10 +438,6 @@ def _jsonl(data: bytes) -> bytes:
 def check_messages(data: bytes) -> None:
     """The message reader (msgpack and JSON Lines), the check, and the evaluation of what
     passes it."""
-    from agent.lab.evaluate import evaluate_messages
-    from agent.lab.truth import parse_truth
-    from agent.model.messages import iter_messages, validate_message
-
     truth = parse_truth(seeds.TRUTH_JSON)
     for form in (data, _jsonl(data)) if data[:1] != b"{" else (data,):
         s = SkipCounter()
@@ -472,10 +461,6 @@ def _fusion() -> _Fusion:
     """One fusion store for the whole run (a fresh one would cost a schema each input);
     the seq counter below keeps inputs apart."""
     if not _FUSION:
-        from agent.backend.ingest import Ingestor
-        from agent.backend.store import FusionStore
-        from agent.model.belief import BeliefMap, Markov, Measurement, StallModel
-
         store = FusionStore(seeds.workdir() / "fusion.sqlite")
         store.conn.execute("PRAGMA synchronous = OFF")  # durability is not under test
         model = StallModel(Measurement(0.1, 0.2), Markov.from_turnover(0.5, 1.0))
@@ -494,8 +479,6 @@ def _fusion() -> _Fusion:
 
 def check_ingest(data: bytes) -> None:
     """The fusion service's ingest of one datagram and of a spool file, as received."""
-    from agent.backend.ingest import KINDS, SpoolReader
-
     f = _fusion()
     ing = f.ingestor
     before = ing.failures
@@ -514,10 +497,6 @@ def check_ingest(data: bytes) -> None:
 
 def check_spool(data: bytes) -> None:
     """The car's spool readers and its own map rebuilt from the spool."""
-    from agent.car.sinks.ownmap import OwnMapSink
-    from agent.car.sinks.spool import last_spooled_seq, read_spool
-    from agent.model.calibration import Calibration
-
     d = seeds.workdir() / f"spool-{next(_counter)}"
     d.mkdir()
     p = d / "spool-000000000001.msgpack"
@@ -539,8 +518,6 @@ _CAL: list = []
 
 def _calibration(Calibration):  # noqa: N803
     if not _CAL:
-        from agent.model.calibration import parse_calibration
-
         _CAL.append(
             parse_calibration(
                 {
@@ -566,27 +543,19 @@ def check_pipeline(data) -> None:
     """Radar frames and NMEA, both damaged, through the car's whole pipeline (decoder,
     clock, poses, segmenter, detection, messages): every message it emits is one the
     fusion takes (validate_message)."""
-    from agent.car.pipeline import Pipeline
-    from agent.model.messages import validate_message
-
     can_lines, gps_lines = data
     p = _file(".log", b"\n".join(can_lines) + b"\n")
     try:
-        from agent.car.io.canlog import read_can_log
-
         batches = list(read_can_log(p, SkipCounter(), fast=True))
     finally:
         _done(p)
     from unittest import mock
-
-    from agent.car.radar.profile import load_radars
 
     if "radars" not in _CAR:  # the vehicle's: loading its DBC costs 0.3 s an input
         _CAR["radars"] = load_radars(_vehicle().radar, _vehicle().sensors)
     radars = _CAR["radars"]
     with mock.patch("agent.car.pipeline.load_radars", lambda cfg, sensors: radars):
         pipe = Pipeline(_vehicle(), _stall_map())
-    from agent.car.driver import Driver
 
     driver = Driver(pipe.front)
     msgs = []
@@ -606,16 +575,12 @@ _CAR: dict = {}
 
 def _vehicle():
     if "vehicle" not in _CAR:
-        from agent.model.vehicle import parse_vehicle
-
         _CAR["vehicle"] = parse_vehicle(seeds.VEHICLE_TOML, "vehicle.toml")
     return _CAR["vehicle"]
 
 
 def _stall_map():
     if "map" not in _CAR:
-        from agent.model.stallmap import parse_stall_map
-
         _CAR["map"] = parse_stall_map(seeds.stall_map_text(), "map.geojson", SkipCounter())
     return _CAR["map"]
 
