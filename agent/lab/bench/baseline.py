@@ -36,10 +36,17 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+import agent.car.detect.occupancy  # noqa: F401 - the detection's modules, before any clock
+from agent.car.can_frames import FrameBatch, frame_key
+from agent.car.detect.params import DetectParams
+from agent.car.driver import Driver
 from agent.car.gps.fixes import Fixes
 from agent.car.radar.detections import DYNPROP_UNKNOWN, Detections
-from agent.car.trip import TripFiles
+from agent.car.radar.profile import KIND_GENERAL, KIND_QUALITY, KIND_STATUS, prob_exist_from_class
+from agent.car.trip import TripFiles, find_trip
+from agent.lab.bench.memory import peak_rss_kb
 from agent.model.errors import SkipCounter
+from agent.model.vehicle import load_vehicle
 
 _PREFIX = re.compile(r"\s*\(\s*(\d+(?:\.\d*)?)\s*\)\s*")
 _KIND_STATUS, _KIND_GENERAL, _KIND_QUALITY = 0, 1, 2
@@ -77,8 +84,6 @@ class FrameDecoder:
     agent.car.radar.decoder.RadarDecoder inside the FrontEnd (same push/flush/skips)."""
 
     def __init__(self, profile):
-        from agent.car.radar.profile import KIND_GENERAL, KIND_QUALITY, KIND_STATUS
-
         self.db = profile.db
         self.skips = SkipCounter()
         self.cycles = 0
@@ -139,8 +144,6 @@ class FrameDecoder:
                     o["prob"] = sig[names["ProbOfExist"]]
 
     def _close(self, cyc: dict) -> None:
-        from agent.car.radar.profile import prob_exist_from_class
-
         self.cycles += 1
         for o in cyc["obj"]:
             prob = float(prob_exist_from_class(o["prob"])) if "prob" in o else np.nan
@@ -176,8 +179,6 @@ def iter_frames(path):
     """(t, can id, payload) per frame, straight from python-can's LogReader; the id as a
     FrameBatch id (a 29-bit one with CAN_EFF_FLAG)."""
     import can
-
-    from agent.car.can_frames import frame_key
 
     with can.LogReader(str(path)) as reader:
         for msg in reader:
@@ -287,8 +288,6 @@ def baseline_params(params=None):
     """The detector's parameters with the SVM step made the plain one: C-SVC on every point
     of the two clusters, fitted with the estimator's own ``fit`` (input validation and
     all)."""
-    from agent.car.detect.params import DetectParams
-
     params = params or DetectParams()
     return dataclasses.replace(
         params,
@@ -306,11 +305,9 @@ def replay_baseline(
 ) -> BaselineResult:
     """The baseline's replay of a trip; ``max_wall_s`` caps its CPU time (checked every
     second of driving), ``max_trip_s`` the driving it reads (from the first frame)."""
-    from agent.car.can_frames import FrameBatch
-    from agent.car.driver import Driver
+    # (c) here: agent.lab.bench.stage_times times these two by swapping the modules' names
     from agent.car.pipeline import Pipeline
     from agent.model.stallmap import load_stall_map
-    from agent.model.vehicle import load_vehicle
 
     t_start = time.perf_counter()
     c_start = time.process_time()
@@ -429,11 +426,6 @@ def child(args: dict, emit) -> None:
     import pynmea2  # noqa: F401
     import sklearn.cluster  # noqa: F401
     import sklearn.svm  # noqa: F401
-
-    import agent.car.detect.occupancy  # noqa: F401
-    import agent.car.pipeline  # noqa: F401
-    from agent.car.trip import find_trip
-    from agent.lab.bench.memory import peak_rss_kb
 
     trip = find_trip(args["trip"])
     res = replay_baseline(trip, args.get("max_wall_s"), args.get("max_trip_s"))

@@ -24,6 +24,9 @@ import time
 
 import numpy as np
 
+from agent.car.detect.meanshift import mean_shift
+from agent.lab.bench.proc import Child
+
 BANDWIDTH_M = 2.0  # the paper's bandwidth facing perpendicular stalls
 PITCH_M = 2.65
 AISLE_HALF_M = 3.65
@@ -60,8 +63,6 @@ def lot_row_points(n: int, seed: int = 0) -> np.ndarray:
 
 def _time_ours(X: np.ndarray, h: float, min_total_s: float = 0.3):
     """Best of repeated runs (at least one, more while they total under min_total_s)."""
-    from agent.car.detect.meanshift import mean_shift
-
     best = math.inf
     total = 0.0
     out = None
@@ -124,8 +125,6 @@ def run(
 ) -> list[dict]:
     """Rows {n, ours_s, clusters, sklearn_s, sklearn ("ok" | "> limit" | "not run"), ari,
     centre_err_m, estimate_s, estimate_seeds}."""
-    from agent.lab.bench.proc import Child
-
     rows = {n: {"n": n, "sklearn": "not run"} for n in ns}
     todo = list(ns)
     over = False  # sklearn went past the limit at some n: larger ones only estimated

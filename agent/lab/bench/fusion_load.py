@@ -39,6 +39,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from agent.backend.ingest import DatagramSource
+from agent.backend.mqtt import MqttSink
+from agent.model.auth import sign, write_keys
+
 CALIBRATION = """\
 schema = "parkagent.calibration/1"
 [kinds.perpendicular]
@@ -68,8 +72,6 @@ class Run:
 def make_messages(vehicles: int, per_vehicle: int, stalls: int, pool: int, seed: int = 1):
     """(keys, signed msgpack messages in send order): vehicle after vehicle, each one's seq
     counting up, every segment ended within the last hour."""
-    from agent.model.auth import sign
-
     rng = np.random.default_rng(seed)
     keys = {f"car-{v:04d}": rng.bytes(32) for v in range(vehicles)}
     ids = list(keys)
@@ -111,8 +113,6 @@ class Service:
     """``parkagent fuse`` as a process, on a fresh database."""
 
     def __init__(self, work: Path, keys: dict[str, bytes], source: list[str]):
-        from agent.model.auth import write_keys
-
         self.db = work / "fusion.sqlite"
         for p in work.glob("fusion.sqlite*"):
             p.unlink()
@@ -221,8 +221,6 @@ class UdpSender:
 
 class MqttSender:
     def __init__(self, url: str):
-        from agent.backend.mqtt import MqttSink
-
         self.sink = MqttSink(url, area="bench")
 
     def send(self, data: bytes) -> None:
@@ -280,8 +278,6 @@ def baseline(transport: str, msgs: list[bytes], work: Path, broker: Broker | Non
     got = threading.Event()
     count = [0]
     if transport in ("unix", "udp"):
-        from agent.backend.ingest import DatagramSource
-
         path = str(work / "count.sock")
         with contextlib.suppress(FileNotFoundError):
             os.unlink(path)

@@ -32,14 +32,25 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.car.can_frames import FrameBatch
+from agent.car.detect import margins
+from agent.car.io.canlog import read_can_log
+from agent.car.io.nmealog import read_nmea_log
+from agent.car.pipeline import FrontEnd, SegmentProcessor
+from agent.car.points import Segment
+from agent.car.replay import fixes_time_key, replay_trip
+from agent.car.trip import find_trip
+from agent.lab.bench.proc import run_task
+from agent.model.errors import SkipCounter
+from agent.model.messages import MessageWriter
+from agent.model.vehicle import load_vehicle
+
 TARGET_P95_S = 0.200
 LIVE_STEP_S = 0.02
 
 
 def densified(segment, n: int, seed: int = 0):
     """The segment with its points resampled to n (originals kept, extras jittered 5 cm)."""
-    from agent.car.points import Segment
-
     pts = segment.points
     m = len(pts)
     if m == 0 or n <= m:
@@ -57,9 +68,6 @@ def densified(segment, n: int, seed: int = 0):
 
 def _segments(trip_dir: str):
     """(segments, projection, vehicle, stall map) as the agent's front end closes them."""
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-
     res = replay_trip(find_trip(trip_dir), keep_results=True)
     pipe = res.pipeline
     return (
@@ -74,15 +82,6 @@ class _LiveLoad:
     """A FrontEnd fed a recorded trip at the pace of a live bus, 20 ms at a time."""
 
     def __init__(self, trip_dir: str):
-        from agent.car.can_frames import FrameBatch
-        from agent.car.io.canlog import read_can_log
-        from agent.car.io.nmealog import read_nmea_log
-        from agent.car.pipeline import FrontEnd
-        from agent.car.replay import fixes_time_key
-        from agent.car.trip import find_trip
-        from agent.model.errors import SkipCounter
-        from agent.model.vehicle import load_vehicle
-
         trip = find_trip(trip_dir)
         skips = SkipCounter()
         self.frames = FrameBatch.concat(list(read_can_log(trip.radar, skips, fast=True)))
@@ -114,11 +113,7 @@ class _LiveLoad:
 
 def child(args: dict, emit) -> None:
     """Child task: close -> message latency of each segment, the daemon's way."""
-    from agent.car.detect import margins
-    from agent.car.pipeline import SegmentProcessor
-
     margins.preload()  # a daemon's start-up, not its first segment's latency
-    from agent.model.messages import MessageWriter
 
     runs = []  # (processor, projection, segment, the trip's name)
     n_max = int(args.get("densify_to") or 0)
@@ -180,8 +175,6 @@ def child(args: dict, emit) -> None:
 
 
 def run(trips: list[Path], live_trip: Path | None, densify_to: int, repeats: int, settings):
-    from agent.lab.bench.proc import run_task
-
     args = {
         "trips": [str(t) for t in trips],
         "live_trip": str(live_trip) if live_trip else None,

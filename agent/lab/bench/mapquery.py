@@ -30,6 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.backend.freespace import FreeQuery, great_circle_m, in_radius, rank_free
+from agent.backend.mapview import from_local
+from agent.backend.service import FusionService, ServiceConfig
+from agent.backend.store import FusionStore
+from agent.car.sinks.spool import SpoolSink
+from agent.model.auth import sign
+from agent.model.calibration import parse_calibration
+from agent.model.stallmap import StallMap
+
 TARGET_P95_S = 0.050
 LOTS_PER_SIDE = 10
 LOT_SPACING_M = 200.0
@@ -53,9 +62,6 @@ CALIBRATION = {
 
 def town_map():
     """The 20,000-stall StallMap (ids L001-001 ...)."""
-    from agent.backend.mapview import from_local
-    from agent.model.stallmap import StallMap
-
     ids, rings = [], []
     # rows: a pair facing an aisle, then another pair
     row_y = [0.0, STALL_L_M + AISLE_M, 2 * STALL_L_M + AISLE_M, 3 * STALL_L_M + 2 * AISLE_M]
@@ -101,21 +107,12 @@ def _summary(xs: list[float]) -> dict:
 
 def scan(table, lat: float, lon: float, radius_m: float) -> np.ndarray:
     """The straightforward search: the distance to every stall (numpy, vectorised)."""
-    from agent.backend.freespace import great_circle_m
-
     ll = table.geom.centroid_lonlat
     return np.flatnonzero(great_circle_m(lat, lon, ll[:, 1], ll[:, 0]) <= radius_m)
 
 
 def child(args: dict, emit) -> None:
     """Child task: builds the town, serves it, times the queries."""
-    from agent.backend.freespace import FreeQuery, great_circle_m, in_radius, rank_free
-    from agent.backend.service import FusionService, ServiceConfig
-    from agent.backend.store import FusionStore
-    from agent.car.sinks.spool import SpoolSink
-    from agent.model.auth import sign
-    from agent.model.calibration import parse_calibration
-
     n_queries = int(args.get("queries", 200))
     rng = np.random.default_rng(17)
     now = 1_715_695_200.0

@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 
 from agent.lab.bench.memory import peak_rss_kb, rss_kb
+from agent.lab.bench.proc import run_task
 
 TARGET_X = 100.0  # replay at least 100 times faster than real time
 
@@ -27,6 +28,7 @@ TARGET_X = 100.0  # replay at least 100 times faster than real time
 def child(args: dict, emit) -> None:
     """Child task: the agent's replay of one trip (imports first, not timed)."""
     t0 = time.perf_counter()
+    # (b) here: numpy, scipy, cantools... timed as the child's import_s, apart from the replay
     import agent.car.detect.occupancy  # noqa: F401 - scipy comes with it
     import agent.car.pipeline  # noqa: F401
     import agent.model.messages  # noqa: F401
@@ -70,16 +72,12 @@ def child(args: dict, emit) -> None:
 
 
 def run_ours(trip, settings, repeats: int = 1, timeout: float | None = None) -> dict | None:
-    from agent.lab.bench.proc import run_task
-
     return run_task("replay", {"trip": str(trip), "repeats": repeats}, settings, timeout)
 
 
 def run_baseline(
     trip, settings, max_wall_s: float, max_trip_s: float | None = None, timeout=None
 ) -> dict | None:
-    from agent.lab.bench.proc import run_task
-
     args = {"trip": str(trip), "max_wall_s": max_wall_s, "max_trip_s": max_trip_s}
     return run_task("baseline", args, settings, timeout)
 

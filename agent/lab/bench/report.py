@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agent.car.detect import kernels
 from agent.lab.bench import (
     clustering,
     latency,
@@ -29,7 +30,7 @@ from agent.lab.bench import (
     replay_speed,
     stage_times,
 )
-from agent.lab.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy
+from agent.lab.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy, run_task
 from agent.lab.bench.trips import (
     SimSpec,
     default_work_dir,
@@ -123,7 +124,6 @@ def _header(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
         f"  every timed run: a child process pinned to CPU {settings.cpu} (of {allowed}), one "
         "thread per pool (OMP/OPENBLAS/MKL_NUM_THREADS=1); imports not timed"
     )
-    from agent.car.detect import kernels
 
     rep.line(
         "  detection kernels (mean-shift disc sums, field-of-view test): "
@@ -575,8 +575,6 @@ def _stage_targets(rep: Report, o: dict) -> None:
 
 
 def section_mapquery(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
-    from agent.lab.bench.proc import run_task
-
     rep.line()
     rep.line(
         "(e) The fusion service's /free on a 20,000-stall map (100 lots of 200 stalls over "

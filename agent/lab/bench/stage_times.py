@@ -18,6 +18,16 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 
+import agent.car.detect.margins as margins
+from agent.car import pipeline, replay
+from agent.car.detect import occupancy
+from agent.car.detect.stages import STAGES
+from agent.car.replay import replay_trip
+from agent.car.trip import find_trip
+from agent.lab.bench import baseline as base
+from agent.lab.bench.proc import run_task
+from agent.model import stallmap
+
 # the rows of the table, in pipeline order (detection stages go between segment and message)
 FRONT = ("setup", "read", "decode", "nmea", "map", "track", "project", "segment")
 BACK = ("message", "other")
@@ -75,11 +85,6 @@ def _patched(obj, name: str, value) -> Iterator[None]:
 def instrumented(sc: StageClock, baseline: bool = False) -> Iterator[None]:
     """The pipeline's parts timed into ``sc`` while inside (class and module attributes are
     swapped back at exit)."""
-    from agent.car import pipeline, replay
-    from agent.car.detect import occupancy
-    from agent.lab.bench import baseline as base
-    from agent.model import stallmap
-
     detect = occupancy.detect_segment
     seg_cls = pipeline.Segmenter
 
@@ -177,13 +182,6 @@ def _counts(trip) -> dict:
 
 def child(args: dict, emit) -> None:
     """Child task: one timed replay of a trip, the agent's or (``baseline``) the baseline's."""
-    import agent.car.detect.margins as margins
-    import agent.car.detect.occupancy  # noqa: F401 - imported before the clock
-    import agent.car.pipeline  # noqa: F401
-    from agent.car.replay import replay_trip
-    from agent.car.trip import find_trip
-    from agent.lab.bench import baseline as base
-
     margins.preload()  # scikit-learn before the clock, as section (b) does
     trip = find_trip(args["trip"])
     sc = StageClock()
@@ -220,8 +218,6 @@ def child(args: dict, emit) -> None:
 
 
 def run(trip, settings, baseline: bool = False, max_wall_s=None, max_trip_s=None) -> dict:
-    from agent.lab.bench.proc import run_task
-
     args = {
         "trip": str(trip),
         "baseline": baseline,
@@ -232,8 +228,6 @@ def run(trip, settings, baseline: bool = False, max_wall_s=None, max_trip_s=None
 
 
 def detection_stage_names() -> list[str]:
-    from agent.car.detect.stages import STAGES
-
     return [s.__name__ for s in STAGES]
 
 
