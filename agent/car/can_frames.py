@@ -209,3 +209,84 @@ class FrameBatch:
             self.channels,
             self.fd[idx],
         )
+
+
+class FrameBuffer:
+    """Frames appended batch by batch and taken from the front, in amortised O(new frames):
+    the driver holds seconds of frames while the GPS catches up, and a replay appends to
+    them thousands of times (concatenating all that is held at each append was a third of
+    a 64-slot radar's replay). Frames are only ever written past the last one held, and
+    room is made in new arrays, so a ``view`` handed out is never overwritten."""
+
+    def __init__(self) -> None:
+        self._names: dict[str, int] = {}
+        self._start = 0  # first frame held
+        self._end = 0  # one past the last
+        self._width = CLASSIC_BYTES
+        self._cap = 0
+        self._alloc(1024)
+
+    def _alloc(self, cap: int) -> None:
+        """New arrays of ``cap`` frames, what is held moved to their front."""
+        lo, hi = self._start, self._end
+        old = (
+            (self.t, self.can_id, self.dlc, self.data, self.channel, self.fd) if self._cap else None
+        )
+        self.t = np.empty(cap, np.float64)
+        self.can_id = np.empty(cap, np.uint32)
+        self.dlc = np.empty(cap, np.uint8)
+        self.data = np.zeros((cap, self._width), np.uint8)
+        self.channel = np.empty(cap, np.int16)
+        self.fd = np.empty(cap, bool)
+        if old is not None:
+            n = hi - lo
+            self.t[:n], self.can_id[:n], self.dlc[:n] = old[0][lo:hi], old[1][lo:hi], old[2][lo:hi]
+            self.data[:n, : old[3].shape[1]] = old[3][lo:hi]
+            self.channel[:n], self.fd[:n] = old[4][lo:hi], old[5][lo:hi]
+        self._cap, self._start, self._end = cap, 0, hi - lo
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    def append(self, batch: FrameBatch) -> None:
+        m = len(batch)
+        if m == 0:
+            return
+        if batch.width > self._width:
+            self._width = batch.width  # the rows widen once (the first CAN FD frame)
+            self._alloc(self._cap)
+        if self._end + m > self._cap:
+            self._alloc(max(2 * (len(self) + m), 1024))
+        remap = np.array(
+            [self._names.setdefault(c, len(self._names)) for c in batch.channels], np.int16
+        )
+        sl = slice(self._end, self._end + m)
+        self.t[sl] = batch.t
+        self.can_id[sl] = batch.can_id
+        self.dlc[sl] = batch.dlc
+        self.data[sl, : batch.width] = batch.data
+        self.channel[sl] = remap[batch.channel]
+        self.fd[sl] = batch.fd
+        self._end += m
+
+    def times(self) -> np.ndarray:
+        """The receive times of the frames held."""
+        return self.t[self._start : self._end]
+
+    def view(self, lo: int, hi: int) -> FrameBatch:
+        """Frames [lo, hi) of those held (0: the first held)."""
+        sl = slice(self._start + lo, self._start + hi)
+        names = tuple(self._names) or ("",)
+        return FrameBatch(
+            self.t[sl],
+            self.can_id[sl],
+            self.dlc[sl],
+            self.data[sl],
+            self.channel[sl],
+            names,
+            self.fd[sl],
+        )
+
+    def drop(self, k: int) -> None:
+        """Forgets the first ``k`` frames held."""
+        self._start += min(k, len(self))

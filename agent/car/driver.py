@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from agent.car.can_frames import FrameBatch
+from agent.car.can_frames import FrameBatch, FrameBuffer
 from agent.car.gps.fixes import Fixes
 from agent.car.pipeline import FrontEnd
 from agent.car.points import Segment
@@ -73,7 +73,11 @@ class Driver:
         self.gps_lost = False
         self.fix_span_utc: tuple[float, float] | None = None  # first and last fix seen
         self._now = -math.inf
-        self._frames: list[FrameBatch] = []  # received, waiting for the GPS to go ahead
+        self._frames = FrameBuffer()  # received, waiting for the GPS to go ahead
+        # Where the STEP_S steps of the held frames begin (indices into them, the first
+        # excepted), found once as frames come in: a replay releases thousands of times.
+        self._cuts = np.empty(0, np.int64)
+        self._scanned = 0  # frames held whose step is known
         self._t0: float | None = None  # the step grid's origin: the first frame
         self._newest_frame_t = -math.inf
         self._newest_step = -math.inf  # step of the newest frame received
@@ -160,7 +164,7 @@ class Driver:
 
     @property
     def held_frames(self) -> int:
-        return sum(len(b) for b in self._frames)
+        return len(self._frames)
 
     @property
     def fix_age_s(self) -> float | None:
@@ -233,31 +237,43 @@ class Driver:
     def _radar_idle(self) -> bool:
         return self._now - self._newest_frame_t >= RADAR_IDLE_S
 
+    def _scan_steps(self) -> None:
+        """The step starts among the frames that came in since the last release."""
+        n, s = len(self._frames), self._scanned
+        if s < n:
+            lo = max(s - 1, 0)
+            step = np.floor((self._frames.times()[lo:n] - self._t0) / STEP_S)
+            new = np.flatnonzero(step[1:] != step[:-1]) + 1 + lo
+            self._cuts = np.concatenate([self._cuts, new]) if self._cuts.size else new
+            self._scanned = n
+
     def _release(self, free: bool, final: bool = False) -> list[Segment]:
         """Pushes the steps of frames that are due, each after the fixes that go ahead of
         it; ``free``: the GPS is not waited for (lost, or the end)."""
         out: list[Segment] = []
-        if self._frames:
-            held = FrameBatch.concat(self._frames) if len(self._frames) > 1 else self._frames[0]
+        held = self._frames
+        n = len(held)
+        if n:
+            self._scan_steps()
             idle = self._radar_idle()
-            # The steps' bounds once for all that is held (a replay hands over a log
-            # batch of many seconds at a time): [starts[k], ends[k]) is step k's frames.
-            step = np.floor((held.t - self._t0) / STEP_S)
-            ends = np.append(np.flatnonzero(step[1:] != step[:-1]) + 1, len(held))
-            done = 0
-            for end in ends.tolist():
+            t, cuts = held.times(), self._cuts
+            done = i = 0
+            while done < n:
+                end = int(cuts[i]) if i < len(cuts) else n
                 if not (free or idle) and (
-                    end == len(held) or int(step[done]) == self._newest_step
+                    end == n or self._step(float(t[done])) == self._newest_step
                 ):
                     break  # the newest step is still being received
-                t_last = float(held.t[end - 1])
+                t_last = float(t[end - 1])
                 if not free and self._heard <= t_last + GPS_LEAD_S:
                     break  # its GPS is not in yet
                 out += self._push_fixes_until(t_last + GPS_LEAD_S)
-                out += self.front.push_frames(held.take(slice(done, end)))
-                done = end
-            rest = held if done == 0 else held.take(slice(done, None))
-            self._frames = [rest] if len(rest) else []
+                out += self.front.push_frames(held.view(done, end))
+                done, i = end, i + 1
+            if done:
+                held.drop(done)
+                self._cuts = cuts[i:] - done
+                self._scanned -= done
         if not self._frames and (final or free or self._radar_idle()):
             # No frame waits for these fixes.
             out += self._push_fixes_until(math.inf if final else self._now)

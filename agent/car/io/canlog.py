@@ -45,6 +45,7 @@ from agent.car.can_frames import (
     FrameBatch,
     frame_key,
 )
+from agent.car.io import candump_c
 from agent.car.io.blfcheck import LimitedReader, safe_length
 from agent.model.errors import InputError, SkipCounter
 
@@ -606,13 +607,31 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
     """(FrameBatch, non-blank lines, lines) of a block of whole lines (ending in a newline);
     line numbers from line_base + 1."""
     arr = np.frombuffer(block, np.uint8)
-    ends = np.flatnonzero(arr == 10)
-    n = int(ends.size)
-    if n == 0:
-        return FrameBatch.empty(), 0, 0
-    starts = np.empty(n, np.int64)
-    starts[0] = 0
-    starts[1:] = ends[:-1] + 1
+    fast = candump_c.parse_block(block)
+    if fast is not None:
+        starts, ends = fast.starts, fast.ends
+        n = len(starts)
+        if n == 0:
+            return FrameBatch.empty(), 0, 0
+        out = _Block(n)
+        rows = np.flatnonzero(fast.ok)
+        if rows.size:
+            codes = np.array([out.code(_channel_name(nm)) for nm in fast.names], np.int16)
+            nbytes = fast.nbytes[rows]
+            data = fast.data[rows] if (nbytes > 8).any() else fast.data[rows, :8]
+            out.put(rows, fast.t[rows], fast.can_id[rows], nbytes, data, fast.fd[rows],
+                    codes[fast.name[rows]])  # fmt: skip
+        if rows.size == n:
+            return out.batch(), n, n
+    else:
+        ends = np.flatnonzero(arr == 10)
+        n = int(ends.size)
+        if n == 0:
+            return FrameBatch.empty(), 0, 0
+        starts = np.empty(n, np.int64)
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
+        out = _Block(n)
     lens = ends - starts
     # A line with a control byte in it (a tab, a NUL, a vertical tab...) goes to the
     # line-by-line parser, which reads it as the python-can path does (whitespace is
@@ -622,12 +641,12 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
     ctrl = np.flatnonzero(ctrl)
     odd = np.zeros(n, bool)
     odd[np.searchsorted(ends, ctrl)] = True
-    out = _Block(n)
-    uniq, counts = np.unique(lens[~odd], return_counts=True)
+    todo = ~odd & ~out.done  # the compiled path's lines are done
+    uniq, counts = np.unique(lens[todo], return_counts=True)
     for L, cnt in zip(uniq.tolist(), counts.tolist(), strict=True):
         if cnt < _MIN_FAST_GROUP or L < 8:
             continue
-        rows = np.flatnonzero((lens == L) & ~odd)
+        rows = np.flatnonzero((lens == L) & todo)
         r0 = int(rows[0])
         if int(rows[-1]) - r0 + 1 == rows.size:
             # One run of consecutive lines of one length (a radar that sends every slot

@@ -635,7 +635,7 @@ class RadarDecoder:
             m_idx = np.flatnonzero(mine)
             if m_idx.size:  # cycles grow with the frame index: each one's last frame
                 cm = cyc[m_idx]
-                ends = np.flatnonzero(np.diff(cm, append=cm[-1] + 1))
+                ends = np.append(np.flatnonzero(cm[1:] != cm[:-1]), cm.size - 1)
                 last_pos[cm[ends]] = pos_s[m_idx[ends]]
             last_t = np.full(len(cycles), np.nan)
             if op:

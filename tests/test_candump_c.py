@@ -1,0 +1,114 @@
+"""The candump reader's compiled path (agent/car/io/_candump.c) gives what the numpy path
+gives, frame for frame and skip for skip: on the real recording, on every trip the suite
+ships, and on lines that are nearly of the plain form (which it must leave to the others)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import DATA, REPO
+
+from agent.car.io import candump_c
+from agent.car.io.canlog import read_can_log
+from agent.model.errors import SkipCounter
+
+LOGS = [
+    DATA / "ars408" / "candump.log",
+    *sorted(REPO.glob("replay_logs/*/radar.log")),
+    *sorted(DATA.glob("second-opinion/*/radar.log.gz")),
+]
+
+# Lines the plain form does not cover (or covers only just): each goes to whichever parser
+# takes it, and the two paths must agree on the frame or on the skip.
+NEAR_PLAIN = [
+    "(1715695202.300000) can0 60A#0011223344556677",
+    "(1715695202.300000) can0 60a#00aabbCCddEEff11",
+    "(1715695202) can0 60A#00",
+    "(1715695202.3) vcan12 1FFFFFFF#00",
+    "(1715695202.300000) can0 0000060A#0102",
+    "(1715695202.300000) can0 800#01",
+    "(1715695202.300000) can0 2000060A#01",
+    "(1715695202.300000) can0 60A#",
+    "(1715695202.300000) can0 60A#R",
+    "(1715695202.300000) can0 60A#0",
+    "(1715695202.300000) can0 60A#001122334455667788",
+    "(1715695202.300000) can0 60A##100112233445566778899AABB",
+    "(1715695202.300000) can0 60A##1001122334455667788",
+    "(1715695202.300000) can0 60A##A00",
+    "(1715695202.300000) can0 60A##",
+    "(1715695202.300000) can0 60A#0011 R",
+    "(1715695202.300000) can0 60A#0011 ",
+    "(1715695202.300000)  can0 60A#0011",
+    "(1715695202.300000) can0  60A#0011",
+    "(1715695202.300000)\tcan0 60A#0011",
+    "(.300000) can0 60A#0011",
+    "(1715695202.) can0 60A#0011",
+    "(17156.952.02) can0 60A#0011",
+    "() can0 60A#0011",
+    "(9007199254740993) can0 60A#0011",
+    "(1234567890123456789) can0 60A#0011",
+    "(1715695202.300000) ca\xe9 60A#0011",
+    "(1715695202.300000) 007 60A#0011",
+    "(1715695202.300000) can0 6 0A#0011",
+    "(1715695202.300000) can0 60AB#0011",
+    "1715695202.300000 can0 60A#0011",
+    "",
+    "   ",
+    "(1715695202.300000) can0 60A#00112\x00",
+    "(1715695202.300000) can" + "9" * 300 + " 60A#0011",
+]
+
+
+def _read(path: Path, compiled: bool, monkeypatch) -> tuple[list, list]:
+    with monkeypatch.context() as m:
+        if not compiled:
+            m.setattr(candump_c, "LIB", None)
+        skips = SkipCounter(max_examples=50)
+        batches = list(read_can_log(path, skips, chunk_frames=4096, fast=True))
+    return batches, sorted(skips.counts.items()) + sorted(
+        (k, tuple(v)) for k, v in skips.examples.items()
+    )
+
+
+def _assert_same(a, b) -> None:
+    assert [len(x) for x in a] == [len(x) for x in b]
+    for x, y in zip(a, b, strict=True):
+        for f in ("t", "can_id", "dlc", "data", "fd", "channel"):
+            u, v = getattr(x, f), getattr(y, f)
+            assert u.dtype == v.dtype and np.array_equal(u, v), f
+        assert x.channels == y.channels
+
+
+def test_the_compiled_path_is_built():
+    # CI builds it (gcc is there); without it the numpy path runs, and this says so.
+    if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
+        pytest.skip("PARKAGENT_KERNELS=numpy asks for the numpy path")
+    assert candump_c.LIB is not None
+
+
+@pytest.mark.parametrize("path", LOGS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_same_frames_on_every_shipped_log(path, monkeypatch):
+    fast, s1 = _read(path, True, monkeypatch)
+    ref, s2 = _read(path, False, monkeypatch)
+    assert sum(len(b) for b in fast) > 1000
+    _assert_same(fast, ref)
+    assert s1 == s2
+
+
+@pytest.mark.parametrize("repeat", [1, 20])
+def test_near_plain_lines_go_where_the_numpy_path_puts_them(tmp_path, monkeypatch, repeat):
+    # repeat=20: each line in a run of its own length, so the numpy layouts meet it too.
+    lines = []
+    for i, line in enumerate(NEAR_PLAIN):
+        lines += [line] * repeat
+        lines.append(f"(1715695203.{i:06d}) can1 123#{i:02X}")
+    path = tmp_path / "radar.log"
+    path.write_bytes("\n".join(lines).encode("latin-1") + b"\n")
+    fast, s1 = _read(path, True, monkeypatch)
+    ref, s2 = _read(path, False, monkeypatch)
+    _assert_same(fast, ref)
+    assert s1 == s2
+    assert sum(len(b) for b in ref) > len(NEAR_PLAIN) and s2  # frames and skips both
