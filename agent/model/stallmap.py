@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from agent.model.bounds import parse_json
 from agent.model.errors import InputError, SkipCounter
+from agent.model.pointgrid import PointGrid
 from agent.model.projection import UtmProjection
 
 KINDS = ("perpendicular", "parallel", "angled")
@@ -132,6 +133,14 @@ class StallMapUtm:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def centers_in_box(self, lo_xy, hi_xy) -> np.ndarray:
+        """Indices (ascending) of the stalls whose centre lies in the box [lo, hi]; the
+        grid behind it is built at the first query (one per map, kept with it)."""
+        grid = self.__dict__.get("_grid")
+        if grid is None:
+            grid = self.__dict__["_grid"] = PointGrid(self.centers_m)
+        return grid.in_box(lo_xy, hi_xy)
 
     @staticmethod
     def from_polygons(

@@ -32,6 +32,7 @@ and gaps alone; stages 1, 2, 5, 9 and the rays of 12 are what it leaves out.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -82,6 +83,8 @@ MIN_GAP_M = 0.1
 ROW_JOIN_M = 0.5
 # A gap's pitch comes from the map's stalls within this of its middle.
 PITCH_NEAR_M = 10.0
+# Added to the bound of the stalls a segment may keep: rounding must not lose one on it.
+_BOX_SLACK_M = 1.0
 
 
 def thin(ctx: SegmentContext) -> None:
@@ -118,11 +121,7 @@ def frame(ctx: SegmentContext) -> None:
     ctx.xy = np.column_stack([ctx.pts.x_m, ctx.pts.y_m])
     m = ctx.stall_map
     if m is not None and len(m):
-        reach = ctx.params.observe.reach_m
-        sc, lc = ctx.frame.project(m.centers_m[:, 0], m.centers_m[:, 1])
-        idx = np.flatnonzero(
-            (np.abs(lc) <= reach) & (sc >= -reach) & (sc <= ctx.frame.length_m + reach)
-        )
+        idx = stalls_near_path(ctx.frame, m, ctx.params.observe.reach_m)
         ctx.near_map = submap(m, idx)
         ctx.geo = stall_geometry(ctx.near_map, ctx.frame)
         ctx.diag["stalls_near"] = int(idx.size)
@@ -133,6 +132,25 @@ def frame(ctx: SegmentContext) -> None:
     ctx.active_vehicle = dataclasses.replace(
         ctx.vehicle, sensors=tuple(s for s in ctx.vehicle.sensors if s.id in active)
     )
+
+
+def stalls_near_path(
+    frame: PathFrame, stall_map: StallMapUtm, reach_m: float, prefilter: bool = True
+) -> np.ndarray:
+    """The stalls (ascending indices) whose centre projects within ``reach_m`` of the path,
+    its ends extended by as much. ``prefilter``: only the stalls in a box around the path
+    are projected. A stall kept has |l| <= reach and |s - s_i| <= length + reach from its
+    nearest path sample i, so it lies within their hypot of the path: the box loses none
+    (tests/test_pointgrid.py compares the two)."""
+    if prefilter:
+        bound = math.hypot(frame.length_m + reach_m, reach_m) + _BOX_SLACK_M
+        lo, hi = frame.xy.min(axis=0) - bound, frame.xy.max(axis=0) + bound
+        cand = stall_map.centers_in_box(lo, hi)
+    else:
+        cand = np.arange(len(stall_map))
+    sc, lc = frame.project(stall_map.centers_m[cand, 0], stall_map.centers_m[cand, 1])
+    keep = (np.abs(lc) <= reach_m) & (sc >= -reach_m) & (sc <= frame.length_m + reach_m)
+    return cand[keep]
 
 
 def filter_points(ctx: SegmentContext) -> None:
