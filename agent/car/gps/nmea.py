@@ -220,6 +220,117 @@ def _latlon(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[float, 
     return lat, lon
 
 
+# The usual RMC and GGA line, whole: an optional host prefix, one sentence (no other '$',
+# '!' or '*'), time and position fields of digits. Its groups are the fields the general
+# path reads (the position split into degrees and minutes as dm_to_sd splits it).
+_FIELD = r"[^,*$!]*"
+_HMS = r"(\d\d)(\d\d)(\d\d(?:\.\d+)?)"
+_POS = r"(\d+)(\d\d\.\d+),([NS]),(\d+)(\d\d\.\d+),([EW])"
+_USUAL_LINE = re.compile(
+    r"(?:\((\d{1,12}\.\d{0,9})\) )?\$((?!P)[A-Z0-9]{2})"  # 1 host time, 2 talker
+    rf"(?:(?:RMC,{_HMS},({_FIELD}),{_POS},({_FIELD}),({_FIELD}),({_FIELD}),{_FIELD},{_FIELD},"
+    rf"({_FIELD})"  # RMC: 3-5 time, 6 status, 7-12 position, 13 speed, 14 course, 15 date, 16 mode
+    rf"|GGA,{_HMS},{_POS},({_FIELD}),{_FIELD},({_FIELD}))"  # GGA: 17-19, 20-25, 26 quality, 27 HDOP
+    rf"(?:,{_FIELD})*\*([0-9A-Fa-f]{{2}})"  # 28 checksum
+    r"|([A-Z]{3}),[^$!]*)",  # 29 any other type (the sentence not looked into)
+    re.ASCII,
+)
+# A body this short is XORed by folding one integer (7 shifts cover 2**7 bytes).
+_FOLD_MAX_CHARS = 128
+
+
+def _xor_short(text: str) -> int:
+    """``_xor`` of a text of at most _FOLD_MAX_CHARS characters: byte i of the integer is
+    XORed onto byte 0 by exactly the shifts whose sizes sum to i."""
+    x = int.from_bytes(text.encode("latin-1", "replace"), "little")
+    x ^= x >> 512
+    x ^= x >> 256
+    x ^= x >> 128
+    x ^= x >> 64
+    x ^= x >> 32
+    x ^= x >> 16
+    x ^= x >> 8
+    return x & 0xFF
+
+
+_NS = ("N", "S")
+_EW = ("E", "W")
+
+
+def _latlon_fast(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[float, float] | None:
+    """``_latlon``, the usual ``ddmm.mmm``/``dddmm.mmm`` fields read without the regex (the
+    same split into degrees and minutes, the same floats); any other field goes to it."""
+    i = lat_f.find(".")
+    j = lon_f.find(".")
+    if not (
+        i >= 3
+        and j >= 3
+        and lat_dir in _NS
+        and lon_dir in _EW
+        and lat_f[:i].isdigit()
+        and lat_f[i + 1 :].isdigit()
+        and lon_f[:j].isdigit()
+        and lon_f[j + 1 :].isdigit()
+        and lat_f.isascii()
+        and lon_f.isascii()
+    ):
+        return _latlon(lat_f, lat_dir, lon_f, lon_dir)
+    lat = float(lat_f[: i - 2]) + float(lat_f[i - 2 :]) / 60
+    lon = float(lon_f[: j - 2]) + float(lon_f[j - 2 :]) / 60
+    if lat_dir == "S":
+        lat = -lat
+    if lon_dir == "W":
+        lon = -lon
+    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
+        return None
+    if lat == 0.0 and lon == 0.0:
+        return None
+    return lat, lon
+
+
+def _position(
+    lat_d: str, lat_m: str, lat_dir: str, lon_d: str, lon_m: str, lon_dir: str
+) -> tuple[float, float] | None:
+    """``_latlon`` of fields already split into degrees and minutes as dm_to_sd splits
+    them (the same floats)."""
+    lat = float(lat_d) + float(lat_m) / 60
+    lon = float(lon_d) + float(lon_m) / 60
+    if lat_dir == "S":
+        lat = -lat
+    if lon_dir == "W":
+        lon = -lon
+    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
+        return None
+    if lat == 0.0 and lon == 0.0:
+        return None
+    return lat, lon
+
+
+def _num_fast(v: str) -> float:
+    """``_num`` of a field's text (float() refuses blank text as _num does)."""
+    try:
+        f = float(v)
+    except ValueError:
+        return math.nan
+    return f if math.isfinite(f) else math.nan
+
+
+_DAYS: dict[str, int | None] = {}
+
+
+def _day(v: str) -> int | None:
+    """An RMC date field as days since 1970-01-01 (None when there is no date), as
+    ``_rmc`` reads it; remembered like ``_datestamp``."""
+    day = _DAYS.get(v, -1)
+    if day == -1:
+        d = _datestamp(v)
+        day = d.toordinal() - _EPOCH_ORDINAL if isinstance(d, date) else None
+        if len(_DAYS) > 64:
+            _DAYS.clear()
+        _DAYS[v] = day
+    return day
+
+
 def _nearest_day(ref_t: float, tod: float) -> float:
     """The instant with this time of day nearest to ref_t (handles midnight)."""
     t = math.floor(ref_t / _DAY_S) * _DAY_S + tod
@@ -269,11 +380,22 @@ class _Epoch:
         self.vtg_course_deg = math.nan
 
 
+_NO_FIXES = Fixes.empty()  # what a feed that completed no epoch returns (nothing to fill)
+
+
 class NmeaParser:
     """Incremental NMEA parser; see the module docstring for the rules."""
 
-    def __init__(self, skips: SkipCounter | None = None, accept_missing_checksum: bool = False):
+    def __init__(
+        self,
+        skips: SkipCounter | None = None,
+        accept_missing_checksum: bool = False,
+        fast: bool = True,
+    ):
         self.skips = skips if skips is not None else SkipCounter()
+        # False: every line through the general path only (the reference the fast path is
+        # tested and benched against; the same output, slower)
+        self.fast = fast
         self.ignored: Counter = Counter()  # standard sentence types not used, by type
         self.accept_missing_checksum = accept_missing_checksum
         self.lines = 0  # lines fed
@@ -292,10 +414,12 @@ class NmeaParser:
             lines = lines.splitlines()
         src = where_prefix or "<nmea>"
         n = first_line
+        plain = self._plain if self.fast else None
         for line in lines:
             self.lines += 1
             try:
-                self._line(line, src, n)
+                if plain is None or not plain(line, src, n):
+                    self._line(line, src, n)
             except Exception:  # never let one line stop the trip; but say so
                 self.skips.skip(R_INTERNAL, f"{src}:{n}")
             n += 1
@@ -312,7 +436,26 @@ class NmeaParser:
 
     def _take(self) -> Fixes:
         if not self._rows:
-            return Fixes.empty()
+            return _NO_FIXES
+        if not self.fast:
+            return self._take_columns()
+        # one array for the rows (a live or replayed stream emits one fix at a time), each
+        # column a contiguous row of it; quality (0..6) is exact as a float
+        f = np.array(self._rows, np.float64).T.copy()
+        self._rows = []
+        return Fixes(
+            t_utc=f[0],
+            t_host=f[1],
+            lat_deg=f[2],
+            lon_deg=f[3],
+            speed_mps=f[4],
+            course_deg=f[5],
+            heading_deg=f[6],
+            quality=f[7].astype(np.int8),
+            hdop=f[8],
+        )
+
+    def _take_columns(self) -> Fixes:
         cols = list(zip(*self._rows, strict=True))
         self._rows = []
         f = [np.asarray(c, np.float64) for c in cols]
@@ -413,7 +556,12 @@ class NmeaParser:
             self._rmc(talker, fields, t_host, where)
         elif kind == "GGA":
             self._gga(talker, fields, t_host, where)
-        elif kind == "HDT":
+        else:
+            self._untimed(kind, talker, fields)
+
+    def _untimed(self, kind: str, talker: str, fields: list[str]) -> None:
+        """HDT, THS, VTG, ZDA: the sentences without an epoch of their own."""
+        if kind == "HDT":
             self._heading(_num(pynmea2.HDT(talker, kind, fields).heading))
         elif kind == "THS":
             # pynmea2 has no THS: heading, mode (A autonomous, E estimated; M manual,
@@ -424,6 +572,165 @@ class NmeaParser:
             self._vtg(pynmea2.VTG(talker, kind, fields))
         elif kind == "ZDA":
             self._zda(pynmea2.ZDA(talker, kind, fields))
+
+    # -- the fast path -------------------------------------------------------------------
+
+    def _plain(self, line, src: str, n: int) -> bool:
+        """The common line read without the general path's splitting, regexes and pynmea2:
+        one ``$`` sentence with a good checksum (after an optional ``(digits.digits) ``
+        prefix), an RMC or GGA of the usual field count, or a type not used. For any other
+        line it returns False having changed nothing, and ``_line`` reads it: so both paths
+        give the same fixes, skips and counts (tests/test_nmea_fast.py)."""
+        if type(line) is not str or len(line) > MAX_LINE_CHARS or not line.isascii():
+            return False
+        s = line.strip()
+        m = _USUAL_LINE.fullmatch(s)
+        if m is not None:
+            other = m[29]
+            if other is None:
+                return self._usual(m, s, src, n)
+            if other not in _USED:
+                if m[1] is not None:
+                    self.host_time_seen = True
+                self.ignored[other] += 1
+                return True
+        if len(s) < 2:
+            return False
+        if s[0] == "(":
+            k = s.find(") $")
+            num = s[1:k]
+            whole, _, frac = num.partition(".")
+            if (
+                k < 0
+                or not 0 < len(whole) <= 12
+                or not whole.isdigit()
+                or len(frac) > 9
+                or (frac and not frac.isdigit())
+            ):
+                return False
+            t_host = float(num)
+            p = s[k + 2 :]
+        elif s[0] == "$":
+            t_host = math.nan
+            p = s
+        else:
+            return False
+        # one sentence, its address five upper-case letters or digits, not a vendor's
+        star = p.rfind("*")
+        if (
+            star < 7
+            or p.find(",") != 6
+            or p.find("$", 1) >= 0
+            or "!" in p
+            or p[1] == "P"
+            or not p[1:6].isalnum()
+            or not p[1:6].isupper()
+        ):
+            return False
+        kind = p[3:6]
+        if kind not in _USED:
+            if t_host == t_host:
+                self.host_time_seen = True
+            self.ignored[kind] += 1
+            return True
+        cs = p[star + 1 :]
+        body = p[1:star]
+        if len(cs) != 2 or cs[0] not in _HEX or cs[1] not in _HEX or int(cs, 16) != _xor(body):
+            return False
+        f = body.split(",")  # f[0] is the address: f[i + 1] is the sentence's field i
+        if kind == "RMC":
+            if len(f) < 13 or (tod := _tod_s(f[1])) is None:
+                return False
+        elif kind == "GGA":
+            if len(f) < 9 or (tod := _tod_s(f[1])) is None:
+                return False
+        else:
+            tod = None
+        if t_host == t_host:
+            self.host_time_seen = True
+        self.sentences += 1
+        talker = p[1:3]
+        if tod is None:
+            self._untimed(kind, talker, f[1:])
+        elif kind == "RMC":
+            ok = f[2] == "A" and f[12] != "N"
+            ep = self._open_at(tod, talker, kind, t_host, src, n)
+            if ep is not None:
+                ep.rmc_ok = ok
+                ep.rmc_pos = _latlon_fast(f[3], f[4], f[5], f[6])
+                ep.rmc_day = _day(f[9])
+                ep.speed_mps = _num_fast(f[7]) * KNOT_MPS
+                c = _num_fast(f[8])
+                ep.course_deg = c % 360.0 if -360.0 <= c <= 720.0 else math.nan
+        else:
+            q = _gps_qual(f[6])
+            ep = self._open_at(tod, talker, kind, t_host, src, n)
+            if ep is not None:
+                ep.gga_quality = q
+                ep.gga_pos = _latlon_fast(f[2], f[3], f[4], f[5])
+                ep.hdop = _num_fast(f[8])
+        return True
+
+    def _usual(self, m: re.Match, s: str, src: str, n: int) -> bool:
+        """An RMC or GGA line of ``_USUAL_LINE``, read from its groups as ``_rmc``/``_gga``
+        read the same fields; False (nothing changed) for a bad checksum or time."""
+        g = m.groups()
+        body = s[m.start(2) : m.start(28) - 1]
+        cs = _xor_short(body) if len(body) <= _FOLD_MAX_CHARS else _xor(body)
+        if int(g[27], 16) != cs:
+            return False
+        rmc = g[2] is not None
+        hh, mm, ss = (g[2], g[3], g[4]) if rmc else (g[16], g[17], g[18])
+        h, mi = int(hh), int(mm)
+        try:
+            sec = float(ss)
+        except ValueError:
+            return False
+        if h > 23 or mi > 59 or not (0.0 <= sec < 61.0):
+            return False
+        tod = h * 3600.0 + mi * 60.0 + sec
+        if g[0] is None:
+            t_host = math.nan
+        else:
+            t_host = float(g[0])
+            self.host_time_seen = True
+        self.sentences += 1
+        if rmc:
+            ep = self._open_at(tod, g[1], "RMC", t_host, src, n)
+            if ep is not None:
+                ep.rmc_ok = g[5] == "A" and g[15] != "N"
+                ep.rmc_pos = _position(g[6], g[7], g[8], g[9], g[10], g[11])
+                ep.rmc_day = _day(g[14])
+                ep.speed_mps = _num_fast(g[12]) * KNOT_MPS
+                c = _num_fast(g[13])
+                ep.course_deg = c % 360.0 if -360.0 <= c <= 720.0 else math.nan
+        else:
+            ep = self._open_at(tod, g[1], "GGA", t_host, src, n)
+            if ep is not None:
+                ep.gga_quality = _gps_qual(g[25])
+                ep.gga_pos = _position(g[19], g[20], g[21], g[22], g[23], g[24])
+                ep.hdop = _num_fast(g[26])
+        return True
+
+    def _open_at(
+        self, tod: float, talker: str, kind: str, t_host: float, src: str, n: int
+    ) -> _Epoch | None:
+        """``_open`` for a time of day already read (the location formatted only when an
+        epoch starts)."""
+        key = round(tod * 1000.0)
+        ep = self._epoch
+        if ep is None or ep.key != key:
+            if ep is not None:
+                self._close(ep)
+            ep = self._epoch = _Epoch(key, tod, t_host, f"{src}:{n}")
+        elif ep.t_host != ep.t_host:
+            ep.t_host = t_host
+        had = ep.kinds.get(kind)
+        if had is not None and (had == "GN" or talker != "GN"):
+            self.ignored[f"{kind} repeated in its epoch"] += 1
+            return None
+        ep.kinds[kind] = talker
+        return ep
 
     # -- per sentence type ---------------------------------------------------------------
 
