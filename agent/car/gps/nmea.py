@@ -224,17 +224,30 @@ def _latlon(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[float, 
 # '!' or '*'), time and position fields of digits. Its groups are the fields the general
 # path reads (the position split into degrees and minutes as dm_to_sd splits it).
 _FIELD = r"[^,*$!]*"
-_HMS = r"(\d\d)(\d\d)(\d\d(?:\.\d+)?)"
+_HMS = r"(\d{4})(\d\d(?:\.\d+)?)"  # hhmm, ss[.sss]
 _POS = r"(\d+)(\d\d\.\d+),([NS]),(\d+)(\d\d\.\d+),([EW])"
 _USUAL_LINE = re.compile(
     r"(?:\((\d{1,12}\.\d{0,9})\) )?\$((?!P)[A-Z0-9]{2})"  # 1 host time, 2 talker
     rf"(?:(?:RMC,{_HMS},({_FIELD}),{_POS},({_FIELD}),({_FIELD}),({_FIELD}),{_FIELD},{_FIELD},"
-    rf"({_FIELD})"  # RMC: 3-5 time, 6 status, 7-12 position, 13 speed, 14 course, 15 date, 16 mode
-    rf"|GGA,{_HMS},{_POS},({_FIELD}),{_FIELD},({_FIELD}))"  # GGA: 17-19, 20-25, 26 quality, 27 HDOP
-    rf"(?:,{_FIELD})*\*([0-9A-Fa-f]{{2}})"  # 28 checksum
-    r"|([A-Z]{3}),[^$!]*)",  # 29 any other type (the sentence not looked into)
+    rf"({_FIELD})"  # RMC: 3-4 time, 5 status, 6-11 position, 12 speed, 13 course, 14 date, 15 mode
+    rf"|GGA,{_HMS},{_POS},({_FIELD}),{_FIELD},({_FIELD}))"  # GGA: 16-17, 18-23, 24 quality, 25 HDOP
+    rf"(?:,{_FIELD})*\*([0-9A-Fa-f]{{2}})"  # 26 checksum
+    r"|([A-Z]{3}),[^$!]*)",  # 27 any other type (the sentence not looked into)
     re.ASCII,
 )
+_HHMM_S: dict[str, float | None] = {}  # "hhmm" -> its seconds of the day (None: not a time)
+
+
+def _hhmm_s(hhmm: str) -> float | None:
+    """``_tod_s``'s hours and minutes (h * 3600.0 + m * 60.0, the same float), remembered:
+    at most 10,000 keys of four digits."""
+    v = _HHMM_S.get(hhmm, -1.0)
+    if v == -1.0:
+        h, m = int(hhmm[:2]), int(hhmm[2:])
+        v = _HHMM_S[hhmm] = h * 3600.0 + m * 60.0 if h <= 23 and m <= 59 else None
+    return v
+
+
 # A body this short is XORed by folding one integer (7 shifts cover 2**7 bytes).
 _FOLD_MAX_CHARS = 128
 
@@ -380,6 +393,7 @@ class _Epoch:
         self.vtg_course_deg = math.nan
 
 
+_TEXT = (str, bytes)
 _NO_FIXES = Fixes.empty()  # what a feed that completed no epoch returns (nothing to fill)
 
 
@@ -410,17 +424,26 @@ class NmeaParser:
 
     def feed(self, lines: Iterable[str], where_prefix: str = "", first_line: int = 1) -> Fixes:
         """Parses lines; returns the fixes whose epochs were completed by them."""
-        if isinstance(lines, str | bytes):
+        if isinstance(lines, _TEXT):
             lines = lines.splitlines()
         src = where_prefix or "<nmea>"
         n = first_line
-        plain = self._plain if self.fast else None
+        if self.fast:
+            plain = self._plain
+            for line in lines:
+                self.lines += 1
+                try:
+                    if not plain(line, src, n):
+                        self._line(line, src, n)
+                except Exception:  # never let one line stop the trip; but say so
+                    self.skips.skip(R_INTERNAL, f"{src}:{n}")
+                n += 1
+            return self._take() if self._rows else _NO_FIXES
         for line in lines:
             self.lines += 1
             try:
-                if plain is None or not plain(line, src, n):
-                    self._line(line, src, n)
-            except Exception:  # never let one line stop the trip; but say so
+                self._line(line, src, n)
+            except Exception:
                 self.skips.skip(R_INTERNAL, f"{src}:{n}")
             n += 1
         return self._take()
@@ -439,9 +462,12 @@ class NmeaParser:
             return _NO_FIXES
         if not self.fast:
             return self._take_columns()
-        # one array for the rows (a live or replayed stream emits one fix at a time), each
-        # column a contiguous row of it; quality (0..6) is exact as a float
-        f = np.array(self._rows, np.float64).T.copy()
+        # one array for the rows, each column a contiguous row of it (one fix, as a live or
+        # replayed stream mostly emits: its columns are contiguous as they are); quality
+        # (0..6) is exact as a float
+        f = np.array(self._rows, np.float64).T
+        if len(self._rows) > 1:
+            f = f.copy()
         self._rows = []
         return Fixes(
             t_utc=f[0],
@@ -586,7 +612,7 @@ class NmeaParser:
         s = line.strip()
         m = _USUAL_LINE.fullmatch(s)
         if m is not None:
-            other = m[29]
+            other = m[27]
             if other is None:
                 return self._usual(m, s, src, n)
             if other not in _USED:
@@ -675,20 +701,16 @@ class NmeaParser:
         """An RMC or GGA line of ``_USUAL_LINE``, read from its groups as ``_rmc``/``_gga``
         read the same fields; False (nothing changed) for a bad checksum or time."""
         g = m.groups()
-        body = s[m.start(2) : m.start(28) - 1]
+        body = s[s.find("$") + 1 : -3]
         cs = _xor_short(body) if len(body) <= _FOLD_MAX_CHARS else _xor(body)
-        if int(g[27], 16) != cs:
+        if int(g[25], 16) != cs:
             return False
         rmc = g[2] is not None
-        hh, mm, ss = (g[2], g[3], g[4]) if rmc else (g[16], g[17], g[18])
-        h, mi = int(hh), int(mm)
-        try:
-            sec = float(ss)
-        except ValueError:
+        base = _hhmm_s(g[2] if rmc else g[15])
+        sec = float(g[3] if rmc else g[16])  # digits, a point, digits: always a float
+        if base is None or sec >= 61.0:
             return False
-        if h > 23 or mi > 59 or not (0.0 <= sec < 61.0):
-            return False
-        tod = h * 3600.0 + mi * 60.0 + sec
+        tod = base + sec
         if g[0] is None:
             t_host = math.nan
         else:
@@ -698,18 +720,18 @@ class NmeaParser:
         if rmc:
             ep = self._open_at(tod, g[1], "RMC", t_host, src, n)
             if ep is not None:
-                ep.rmc_ok = g[5] == "A" and g[15] != "N"
-                ep.rmc_pos = _position(g[6], g[7], g[8], g[9], g[10], g[11])
-                ep.rmc_day = _day(g[14])
-                ep.speed_mps = _num_fast(g[12]) * KNOT_MPS
-                c = _num_fast(g[13])
+                ep.rmc_ok = g[4] == "A" and g[14] != "N"
+                ep.rmc_pos = _position(g[5], g[6], g[7], g[8], g[9], g[10])
+                ep.rmc_day = _day(g[13])
+                ep.speed_mps = _num_fast(g[11]) * KNOT_MPS
+                c = _num_fast(g[12])
                 ep.course_deg = c % 360.0 if -360.0 <= c <= 720.0 else math.nan
         else:
             ep = self._open_at(tod, g[1], "GGA", t_host, src, n)
             if ep is not None:
-                ep.gga_quality = _gps_qual(g[25])
-                ep.gga_pos = _position(g[19], g[20], g[21], g[22], g[23], g[24])
-                ep.hdop = _num_fast(g[26])
+                ep.gga_quality = _gps_qual(g[23])
+                ep.gga_pos = _position(g[17], g[18], g[19], g[20], g[21], g[22])
+                ep.hdop = _num_fast(g[24])
         return True
 
     def _open_at(

@@ -48,6 +48,7 @@ TASKS = {
     "latency": "agent.lab.bench.latency:child",
     "mapquery": "agent.lab.bench.mapquery:child",
     "stages": "agent.lab.bench.stage_times:child",
+    "nmea_rate": "agent.lab.bench.nmea_rate:child",
 }
 _REPO = Path(__file__).resolve().parents[3]
 

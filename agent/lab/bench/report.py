@@ -26,6 +26,7 @@ from agent.lab.bench import (
     latency,
     mapquery,
     memory,
+    nmea_rate,
     radars,
     replay_speed,
     stage_times,
@@ -43,7 +44,6 @@ SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars", "
 # issue 14's targets, on the dense trip (section g)
 TARGET_DENSE_X = 300.0
 TARGET_DECODE_FPS = 300_000.0
-TARGET_NMEA_LPS = 100_000.0
 
 
 @dataclass
@@ -502,6 +502,9 @@ def section_stages(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> No
         _stage_table(rep, label, o, b)
         if label.startswith("dense"):
             _stage_targets(rep, o)
+    nmea_rate.report_row(
+        rep, [label for label, _ in trips], nmea_rate.run([p for _, p in trips], settings)
+    )
 
 
 def _stage_table(rep: Report, label: str, o: dict, b: dict) -> None:
@@ -561,11 +564,8 @@ def _stage_targets(rep: Report, o: dict) -> None:
         else f"{fps:,.0f} frames/s",
     )
     lps = o["nmea_lines"] / st["nmea"] if st.get("nmea") else 0.0
-    rep.target(
-        f"issue 14: NMEA parsing >= {TARGET_NMEA_LPS:,.0f} lines/s",
-        lps >= TARGET_NMEA_LPS,
-        f"{lps:,.0f} lines/s (reading the file included)",
-    )
+    # the target is the NMEA row's (agent.lab.bench.nmea_rate): here timers wrap every line
+    rep.line(f"    NMEA in the stage table: {lps:,.0f} lines/s (the file's reading and timers in)")
 
 
 # -- the run --------------------------------------------------------------------------------
