@@ -238,6 +238,10 @@ def test_stage_table_times_every_stage_beside_the_baseline(tmp_path, capsys):
     lot = {ln.split()[0]: ln.split()[1:] for ln in lines[heads[0] + 2 : heads[0] + 3 + len(names)]}
     assert float(lot["cluster"][-1].rstrip("x")) > 10.0, lot["cluster"]
     assert float(lot["decode"][-1].rstrip("x")) > 1.0, lot["decode"]
+    # the NMEA row: the fast path beside the general per-line path, on the same lines
+    row = [ln.strip() for ln in lines if ln.strip().startswith("NMEA lines/s")]
+    assert len(row) == 1 and "ours " in row[0] and "path (baseline) " in row[0], row
+    assert "DIFFERENT FIXES" not in row[0]
     for target in ("replay >= 300x real time, dense", "decoding >= 300,000", "NMEA parsing"):
         got = [ln for ln in lines if target in ln]
         assert len(got) == 2 and all(g.split()[0] in ("PASS", "FAIL") for g in got), target

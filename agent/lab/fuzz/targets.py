@@ -218,6 +218,18 @@ def check_nmea(lines: list[bytes]) -> None:
     text = [ln.decode("utf-8", "replace") for ln in lines]
     fixes = [p.feed(text[: len(text) // 2]), p.feed(text[len(text) // 2 :]), p.flush()]
     expect(R_INTERNAL not in p.skips.counts, f"NMEA parser internal error: {p.skips.examples}")
+    g = NmeaParser(fast=False)  # the general path: the fast one must give the same, bit for bit
+    ref = [g.feed(text[: len(text) // 2]), g.feed(text[len(text) // 2 :]), g.flush()]
+    expect(
+        all(
+            np.asarray(getattr(a, c)).tobytes() == np.asarray(getattr(b, c)).tobytes()
+            for a, b in zip(fixes, ref, strict=True)
+            for c in a.__dataclass_fields__
+        )
+        and (p.skips.counts, p.skips.examples, p.ignored)
+        == (g.skips.counts, g.skips.examples, g.ignored),
+        "the NMEA parser's fast and general paths differ",
+    )
     f = _file(".nmea", b"\n".join(lines))
     try:
         s = SkipCounter()
