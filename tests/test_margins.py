@@ -79,53 +79,62 @@ def test_free_spaces():
 # -- the fast fit: the estimator's answer without its input validation ----------------------
 
 
-@pytest.mark.parametrize("seed", range(6))
-@pytest.mark.parametrize("nu", [0.0, 0.02, 0.3])
-def test_fast_fit_is_the_estimators_fit(seed, nu):
-    from sklearn.svm import SVC, NuSVC
-
-    from agent.car.detect import margins
-
+def _random_problem(seed: int):
     rng = np.random.default_rng(seed)
     na, nb = rng.integers(5, 300, 2)
     gap = rng.uniform(-0.5, 2.0)  # overlapping clusters too: soft margins with bound SVs
     X = np.concatenate(
         [
-            rng.normal([-1.0 - gap / 2, 0], 0.6, (na, 2)),
-            rng.normal([1.0 + gap / 2, 0], 0.6, (nb, 2)),
+            rng.normal([-1.0 - gap / 2, 0], rng.uniform(0.1, 0.8), (na, 2)),
+            rng.normal([1.0 + gap / 2, 0], rng.uniform(0.1, 0.8), (nb, 2)),
         ]
     )
-    y = np.concatenate([-np.ones(na), np.ones(nb)])
-    if nu > 0:
-        nu_ok = min(nu, 0.95 * 2 * min(na, nb) / (na + nb))
-        make = lambda: NuSVC(kernel="linear", nu=nu_ok)  # noqa: E731
-    else:
-        make = lambda: SVC(kernel="linear", C=1.0)  # noqa: E731
-    w, b = margins._libsvm_fit(make(), X, y)
-    ref = make().fit(X, y)
-    assert np.array_equal(w, ref.coef_[0]) and b == float(ref.intercept_[0])
+    if rng.random() < 0.3:
+        X = np.round(X, 2)  # ties, as a quantized radar gives
+    return X, np.concatenate([-np.ones(na), np.ones(nb)]), na, nb
 
 
-def test_fast_fit_is_checked_once_and_falls_back(monkeypatch):
+# The fast path calls a private entry point of scikit-learn without the estimator: these
+# many random problems (both SVM types, separable or not) are what holds it to fit().
+@pytest.mark.parametrize("seed", range(40))
+@pytest.mark.parametrize("nu", [0.0, 0.02, 0.3])
+def test_fast_fit_is_the_estimators_fit(seed, nu):
+    from agent.car.detect import margins
+
+    X, y, na, nb = _random_problem(seed)
+    nu_ok = min(nu, 0.95 * 2 * min(na, nb) / (na + nb)) if nu > 0 else 0.0
+    c = 0.0 if nu > 0 else float(np.random.default_rng(seed).choice([0.1, 1.0, 10.0]))
+    w, b = margins._libsvm_fit(X, y, c, nu_ok)
+    w_ref, b_ref = margins._estimator_fit(X, y, c, nu_ok)
+    assert np.array_equal(w, w_ref) and b == b_ref
+
+
+def test_fast_fit_hands_libsvm_the_estimators_parameters():
+    from sklearn.svm import SVC, NuSVC
+
+    from agent.car.detect import margins
+
+    for svm, kind in ((SVC(kernel="linear", C=2.0), 0), (NuSVC(kernel="linear", nu=0.1), 1)):
+        assert ["c_svc", "nu_svc"][kind] == svm._impl
+        assert (margins._SVC_TYPE, margins._NU_SVC_TYPE)[kind] == kind
+        assert svm.tol == margins._TOL and svm.cache_size == margins._CACHE_MB
+        assert svm.degree == margins._DEGREE and svm.coef0 == margins._COEF0
+        assert svm.epsilon == margins._EPSILON and svm.max_iter == margins._MAX_ITER
+        assert svm.shrinking == margins._SHRINKING
+    assert NuSVC(kernel="linear").C == 0.0 and SVC(kernel="linear").nu == 0.0  # what we pass
+
+
+def test_no_binding_falls_back_to_the_estimator(monkeypatch):
     from agent.car.detect import margins
 
     rng = np.random.default_rng(7)
     a, b = face(rng, -3.0, -0.5, 80), face(rng, 0.5, 3.0, 80)
     u = np.array([1.0, 0.0])
-    monkeypatch.setattr(margins, "_FAST_OK", None)
-    first = svm_gap(a, b, u, nu=0.02)
-    assert margins._FAST_OK is True  # the first fast answer was compared with fit's
-    second = svm_gap(a, b, u, nu=0.02)  # now the fast path alone
-    assert first.method == "svm"
-    assert np.array_equal(second.start_xy, first.start_xy) and second.length_m == first.length_m
-    # a binding that disagrees is dropped for the estimator's fit, with the same answer
-    monkeypatch.setattr(margins, "_FAST_OK", None)
-    monkeypatch.setattr(
-        margins, "_libsvm_fit", lambda svm, X, y: (np.array([9.0, 9.0]), 9.0), raising=True
-    )
-    again = svm_gap(a, b, u, nu=0.02)
-    assert margins._FAST_OK is False
-    assert np.array_equal(again.start_xy, first.start_xy) and again.length_m == first.length_m
+    fast = svm_gap(a, b, u, nu=0.02)
+    monkeypatch.setattr(margins, "_binding", lambda: None)
+    plain = svm_gap(a, b, u, nu=0.02)
+    assert fast.method == plain.method == "svm"
+    assert np.array_equal(plain.start_xy, fast.start_xy) and plain.length_m == fast.length_m
 
 
 def test_percentile_of_sorted_is_numpys():
@@ -158,8 +167,9 @@ def test_the_estimators_own_fit_when_asked():
     assert plain.length_m == pytest.approx(fast.length_m, abs=1e-9)
 
 
-def test_the_detection_imports_scikit_learn_only_at_the_first_fit():
-    # scikit-learn (with scipy.stats, joblib...) is most of a replay's start-up (issue 14)
+def test_the_fit_loads_libsvm_without_scikit_learn():
+    # scikit-learn's __init__ (its estimators, scipy.stats, joblib...) was most of a
+    # replay's start-up (issue 14): the fit loads only its libsvm binding, at the first fit
     import subprocess
     import sys
 
@@ -167,11 +177,11 @@ def test_the_detection_imports_scikit_learn_only_at_the_first_fit():
         "import sys, numpy as np\n"
         "import agent.car.replay, agent.car.detect.occupancy\n"
         "from agent.car.detect import margins\n"
-        "print('sklearn' in sys.modules)\n"
+        "print('sklearn.svm._libsvm' in sys.modules)\n"
         "rng = np.random.default_rng(1)\n"
         "a, b = rng.normal([-2, 0], 0.3, (40, 2)), rng.normal([2, 0], 0.3, (40, 2))\n"
-        "margins.svm_gap(a, b, np.array([1.0, 0.0]))\n"
-        "print('sklearn' in sys.modules)\n"
+        "g = margins.svm_gap(a, b, np.array([1.0, 0.0]))\n"
+        "print(g.method, 'sklearn.svm._libsvm' in sys.modules, 'sklearn' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "True"]
+    assert out.stdout.split() == ["False", "svm", "True", "False"]

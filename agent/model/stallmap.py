@@ -32,10 +32,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.model.bounds import parse_json
 from agent.model.errors import InputError, SkipCounter
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 from agent.model.projection import UtmProjection
 
 KINDS = ("perpendicular", "parallel", "angled")

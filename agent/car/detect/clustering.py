@@ -16,12 +16,12 @@ slower passes and faster radars give more points per car, and the threshold foll
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.detect.grouped import groups, percentiles
 from agent.car.detect.meanshift import mean_shift
 from agent.car.detect.params import ClusterParams
 from agent.car.points import Poses, ProjectedPoints
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 from agent.model.vehicle import VehicleConfig
 
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.detect.params import FilterParams
 from agent.car.points import Poses, ProjectedPoints
 from agent.car.radar.detections import DYNPROP_CROSSING_MOVING, DYNPROP_MOVING, DYNPROP_ONCOMING
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 from agent.model.stallmap import StallMapUtm
 
 # DynProp values that mean the object moves over the ground.

@@ -23,9 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.detect.stallframe import StallFrames
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 
 # Where a parked car's aisle-facing face can stand, in the stall's own frame (u across a
 # car's axis, from the stall's middle; v along it, inward from the front line): from a

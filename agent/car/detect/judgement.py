@@ -31,10 +31,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaln
 
 from agent.car.detect.freespace import StallEvidence
 from agent.car.detect.grouped import run_positions
+from agent.car.detect.logmath import gammaln
 from agent.car.detect.stallframe import StallGeometry
 
 

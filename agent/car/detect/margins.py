@@ -19,14 +19,15 @@ lies there) to keep it fast on clusters of thousands of points.
 
 Speed: on these problems (at most 2 x 300 points in 2-D) libsvm's solve takes ~0.1 ms, and
 scikit-learn's ``fit`` spends ~1.5 ms around it validating its input (check_array,
-type_of_target, parameter checks). A segment has tens of gaps, so the gap step was mostly
-validation. ``_fit_linear`` hands the already clean arrays to the very call ``fit`` makes
-(``sklearn.svm._libsvm.fit``, with the estimator's own parameters and y encoded as ``fit``
-encodes it), and builds ``coef_`` and ``intercept_`` as ``fit`` does: the same solver on the
-same input, so the same floats. That entry point is private, so its answer is checked
-against the estimator's own ``fit`` on the first call in each process; on any mismatch or
-error the estimator's ``fit`` is used from then on. (Fitting on fewer points and checking
-the KKT conditions on the rest would shorten a solve that is not where the time goes.)
+type_of_target, parameter checks); importing scikit-learn takes over a second. So the fit
+hands the already clean arrays to the very call ``fit`` makes (``sklearn.svm._libsvm.fit``,
+loaded by agent.model.native without scikit-learn's __init__), with the parameters the
+estimator passes and y encoded as ``fit`` encodes it, and builds ``coef_`` and
+``intercept_`` as ``fit`` does: the same solver on the same input, so the same floats. That
+entry point is private; tests/test_margins.py holds it to the estimator's own ``fit`` (the
+answers, and the parameters below against the estimator's) on many random problems. Where
+the binding cannot be loaded, or a problem is not clean two-class input, the estimator's
+``fit`` is used.
 """
 
 from __future__ import annotations
@@ -38,26 +39,31 @@ from types import ModuleType
 import numpy as np
 
 from agent.car.detect.grouped import percentile_sorted
+from agent.model import native
+
+# What SVC(kernel="linear", C=c) and NuSVC(kernel="linear", nu=nu) hand libsvm (scikit-learn
+# 1.9's defaults; the tests compare them with the estimators' own).
+_SVC_TYPE, _NU_SVC_TYPE = 0, 1  # LIBSVM_IMPL: c_svc, nu_svc
+_TOL = 1e-3
+_CACHE_MB = 200.0
+_DEGREE = 3
+_COEF0 = 0.0
+_EPSILON = 0.0
+_MAX_ITER = -1
+_SHRINKING = True
 
 
 @functools.cache
-def _svm() -> tuple[ModuleType, ModuleType | None]:
-    """(sklearn.svm, its libsvm binding or None), imported at the first fit: scikit-learn
-    (scipy.stats, joblib...) is over half of a replay's start-up and only the gaps use it."""
-    import sklearn.svm
-
-    try:  # the binding scikit-learn's SVC.fit calls (see the module docstring)
-        from sklearn.svm import _libsvm
-    except ImportError:  # pragma: no cover - a scikit-learn without it: the estimator's fit
-        _libsvm = None
-    return sklearn.svm, _libsvm
+def _binding() -> ModuleType | None:
+    """scikit-learn's libsvm binding, loaded at the first fit (or by preload)."""
+    return native.libsvm()
 
 
 def preload() -> None:
-    """Imports scikit-learn now rather than at the first fit: for what times segments (the
-    bench's children, before their clocks; a live agent's worker before its first close,
-    which would otherwise carry the ~1 s import)."""
-    _svm()
+    """Loads the libsvm binding now rather than at the first fit: for what times segments
+    (the bench's children, before their clocks; a live agent's worker before its first
+    close)."""
+    _binding()
 
 
 @dataclass(frozen=True)
@@ -117,10 +123,9 @@ def svm_gap(
     if nu > 0:
         # nu must leave both classes feasible: nu <= 2 min(n-, n+) / n
         nu_ok = min(nu, 0.95 * 2 * min(len(za), len(zb)) / len(X))
-        svm = _svm()[0].NuSVC(kernel="linear", nu=nu_ok)
+        w, b = _fit_linear(X, y, 0.0, nu_ok, fast_fit)
     else:
-        svm = _svm()[0].SVC(kernel="linear", C=c)
-    w, b = _fit_linear(svm, X, y, fast_fit)
+        w, b = _fit_linear(X, y, c, 0.0, fast_fit)
     wu = float(w[0])
     # A separator that does not cut across the row (its normal more than 60 degrees off
     # the row) says nothing about the free length along it.
@@ -135,14 +140,14 @@ def svm_gap(
     return MarginGap(to_world(x_a), to_world(x_b), 2.0 / wu, "svm")
 
 
-# None: not checked yet in this process; True: _libsvm_fit agrees with the estimator's fit.
-_FAST_OK: bool | None = None
-
-
-def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
-    """What ``svm.fit(X, y)`` computes for a two-class linear SVC/NuSVC, without its input
-    validation: (coef_[0], intercept_[0]). X: float64 (n, 2), y: -1/+1."""
-    sk_svm, _libsvm = _svm()
+def _libsvm_fit(X: np.ndarray, y: np.ndarray, c: float, nu: float) -> tuple[np.ndarray, float]:
+    """What ``svm.fit(X, y)`` computes for a two-class linear SVC (``nu`` 0, ``C=c``) or
+    NuSVC (``nu`` > 0), without its input validation: (coef_[0], intercept_[0]).
+    X: float64 (n, 2), y: -1/+1. A ValueError where fit() would raise its own error or
+    libsvm does not converge."""
+    _libsvm = _binding()
+    if _libsvm is None:
+        raise ValueError("no libsvm binding")
     X = np.ascontiguousarray(X, dtype=np.float64)
     if not np.isfinite(X).all() or np.unique(y).size != 2:
         raise ValueError("not a clean two-class problem")  # fit() raises its own error
@@ -154,21 +159,21 @@ def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     support, sv, _, dual, intercept, _, _, status, _ = _libsvm.fit(
         X,
         y_enc,
-        svm_type=1 if isinstance(svm, sk_svm.NuSVC) else 0,  # LIBSVM_IMPL: c_svc 0, nu_svc 1
+        svm_type=_NU_SVC_TYPE if nu > 0 else _SVC_TYPE,
         sample_weight=np.empty(0),
         class_weight=np.ones(2),  # compute_class_weight(None, ...)
         kernel="linear",
-        C=float(svm.C),
-        nu=float(svm.nu),
+        C=float(c),
+        nu=float(nu),
         probability=False,
-        degree=int(svm.degree),
-        shrinking=bool(svm.shrinking),
-        tol=float(svm.tol),
-        cache_size=float(svm.cache_size),
-        coef0=float(svm.coef0),
+        degree=_DEGREE,
+        shrinking=_SHRINKING,
+        tol=_TOL,
+        cache_size=_CACHE_MB,
+        coef0=_COEF0,
         gamma=gamma,
-        epsilon=float(svm.epsilon),
-        max_iter=int(svm.max_iter),
+        epsilon=_EPSILON,
+        max_iter=_MAX_ITER,
         random_seed=0,  # used by libsvm only for probability estimates
     )
     if status != 0 or not (np.isfinite(dual).all() and np.isfinite(intercept).all()):
@@ -178,22 +183,27 @@ def _libsvm_fit(svm, X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return ((-dual) @ sv)[0], -float(intercept[0])
 
 
-def _fit_linear(svm, X: np.ndarray, y: np.ndarray, fast: bool = True) -> tuple[np.ndarray, float]:
-    """(w, b) of the linear SVM ``svm`` fitted to (X, y): ``svm.fit``'s answer, fast."""
-    global _FAST_OK
-    w = None
-    if fast and _svm()[1] is not None and _FAST_OK is not False:
-        try:
-            w, b = _libsvm_fit(svm, X, y)
-        except (TypeError, ValueError, AttributeError):
-            w = None  # this problem goes the estimator's way (which raises as it would)
-        if w is not None and _FAST_OK:
-            return w, b
+def _estimator_fit(X: np.ndarray, y: np.ndarray, c: float, nu: float) -> tuple[np.ndarray, float]:
+    """(coef_[0], intercept_[0]) of scikit-learn's own estimator fitted to (X, y)."""
+    # imported here: scikit-learn takes over a second and only this path needs it
+    from sklearn.svm import SVC, NuSVC
+
+    svm = NuSVC(kernel="linear", nu=nu) if nu > 0 else SVC(kernel="linear", C=c)
     svm.fit(X, y)
-    w_ref, b_ref = svm.coef_[0], float(svm.intercept_[0])
-    if w is not None:  # the first fast answer in this process: the check
-        _FAST_OK = bool(np.array_equal(w, w_ref) and b == b_ref)
-    return w_ref, b_ref
+    return svm.coef_[0], float(svm.intercept_[0])
+
+
+def _fit_linear(
+    X: np.ndarray, y: np.ndarray, c: float, nu: float, fast: bool = True
+) -> tuple[np.ndarray, float]:
+    """(w, b) of the linear SVM fitted to (X, y) (NuSVC where ``nu`` > 0, else SVC with C
+    ``c``): ``fit``'s answer, fast unless ``fast`` is False."""
+    if fast:
+        try:
+            return _libsvm_fit(X, y, c, nu)
+        except (TypeError, ValueError, AttributeError):
+            pass  # this problem goes the estimator's way (which raises as it would)
+    return _estimator_fit(X, y, c, nu)
 
 
 def free_spaces(length_m: float, pitch_m: float) -> int:

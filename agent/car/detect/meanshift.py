@@ -60,9 +60,9 @@ could be counted differently. On random data the clusterings agree exactly.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.detect import kernels
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 
 _STRIP_DIV = 4  # strip width h / 4
 # Cell height h / 128 to start with. The samples in a strip's cells that the disc's edge may

@@ -12,13 +12,13 @@ a double lot, seen past the first) is hidden by the cars in front and is not cou
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.detect import kernels
 from agent.car.detect.grouped import run_positions
 from agent.car.detect.pathframe import PathFrame
 from agent.car.detect.stallframe import hidden_behind, rectangle_fronts
 from agent.car.points import Poses
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 from agent.model.stallmap import StallMapUtm
 from agent.model.vehicle import VehicleConfig
 

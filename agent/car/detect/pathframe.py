@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agent.car.points import Poses
+from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 
 _STEP_M = 0.1  # resampling step of the path
 # At most this many samples (20 km at 0.1 m; the segmenter cuts segments at 600 m): no

@@ -36,9 +36,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
 from agent.car.detect.grouped import run_positions
+from agent.car.detect.logmath import logsumexp
 from agent.car.detect.params import RegistrationParams
 from agent.car.detect.stallframe import StallGeometry
 

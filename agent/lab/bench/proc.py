@@ -44,6 +44,7 @@ TASKS = {
     "probe": "agent.lab.bench.proc:probe_child",
     "clustering": "agent.lab.bench.clustering:child",
     "replay": "agent.lab.bench.replay_speed:child",
+    "startup": "agent.lab.bench.startup:child",
     "baseline": "agent.lab.bench.baseline:child",
     "latency": "agent.lab.bench.latency:child",
     "mapquery": "agent.lab.bench.mapquery:child",

@@ -29,6 +29,7 @@ from agent.lab.bench import (
     radars,
     replay_speed,
     stage_times,
+    startup,
 )
 from agent.lab.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy, run_task
 from agent.lab.bench.trips import (
@@ -287,6 +288,20 @@ def section_replay(
         rep.line(
             f"    imports before the clock (not counted): {min(imp):.1f}-{max(imp):.1f} s per "
             "process (numpy, scipy, scikit-learn, cantools, pyproj)"
+        )
+    pilot = next((t for t in trips if t.kind == "shipped" and t.path.name == "pilot"), None)
+    if pilot is not None:
+        st = startup.run(pilot.path, settings, runs=3 if cfg.quick else 5)
+        rep.line(
+            f"    start-up of a replay of {pilot.label} (best of runs): to the first frame "
+            f"{st['first_frame_s']:.2f} s + the first fit's loads {st['first_fit_s']:.2f} s = "
+            f"{st['startup_s']:.2f} s; a process importing numpy {st['numpy_s']:.2f} s "
+            f"(x{st['startup_s'] / st['numpy_s']:.1f})"
+        )
+        rep.target(
+            f"replay start-up < {startup.TARGET_S:g} s, {pilot.label}",
+            st["startup_s"] < startup.TARGET_S,
+            f"{st['startup_s']:.2f} s",
         )
     for trip in trips:
         o = ours_res[trip.label]
