@@ -49,8 +49,9 @@ WRITER = textwrap.dedent(
 )
 
 
-def test_kill_9_loses_nothing_reported_written(tmp_path):
-    spool_dir = tmp_path / "spool"
+def _kill_writer_after(spool_dir, n: int) -> list[int]:
+    """Runs WRITER on ``spool_dir``, SIGKILLs it once it has reported ``n`` messages written
+    (mid-loop, wherever it is); returns every seq it reported."""
     child = subprocess.Popen(
         [sys.executable, "-c", WRITER, str(spool_dir)],
         stdout=subprocess.PIPE,
@@ -61,19 +62,25 @@ def test_kill_9_loses_nothing_reported_written(tmp_path):
     reported = []
     deadline = time.monotonic() + 20
     try:
-        while len(reported) < 300 and time.monotonic() < deadline:
+        while len(reported) < n and time.monotonic() < deadline:
             line = child.stdout.readline()
             if not line:
                 break
             reported.append(int(line))
     finally:
-        child.send_signal(signal.SIGKILL)  # mid-loop, wherever it is
+        child.send_signal(signal.SIGKILL)
         child.wait(10)
         # What the child reported after we stopped reading is still in the pipe: every
         # one of those was written too.
         reported += [int(x) for x in child.stdout.read().split()]
         child.stdout.close()
     assert child.returncode == -signal.SIGKILL
+    return reported
+
+
+def test_kill_9_loses_nothing_reported_written(tmp_path):
+    spool_dir = tmp_path / "spool"
+    reported = _kill_writer_after(spool_dir, 300)
     assert len(reported) >= 300, "the writer did not get going"
 
     skips = SkipCounter()
@@ -105,26 +112,7 @@ def test_kill_9_mid_write_with_damaged_records_in_the_spool(tmp_path):
         deep = [deep]
     old = spool_dir / "spool-000000000000.msgpack"
     old.write_bytes(bytes.fromhex("8181a1610102") + msgpack.packb({"seq": 0, "gaps": deep}))
-    child = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(spool_dir)],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
-    reported = []
-    deadline = time.monotonic() + 20
-    try:
-        while len(reported) < 200 and time.monotonic() < deadline:
-            line = child.stdout.readline()
-            if not line:
-                break
-            reported.append(int(line))
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait(10)
-        reported += [int(x) for x in child.stdout.read().split()]
-        child.stdout.close()
+    reported = _kill_writer_after(spool_dir, 200)
     assert len(reported) >= 200, "the writer did not get going"
     skips = SkipCounter()
     got = [m["seq"] for m in read_spool(spool_dir, skips)]
