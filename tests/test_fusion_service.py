@@ -15,6 +15,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from fusion_msgs import make_msg
 
 from agent.car.sinks.datagram import open_datagram_sink
 from agent.car.sinks.spool import SpoolSink
@@ -46,26 +47,6 @@ def env(tmp_path):
     (tmp_path / "cal.toml").write_text(CALIBRATION)
     (tmp_path / "spool").mkdir()
     return tmp_path, keys
-
-
-def make_msg(vid: str, seq: int, t_end: float, stalls: dict[str, bool]) -> dict:
-    return {
-        "schema": "parkagent.occupancy/1",
-        "vehicle_id": vid,
-        "seq": seq,
-        "segment": {
-            "id": f"{vid}-{seq:06d}",
-            "t_start": t_end - 40.0,
-            "t_end": t_end,
-            "points": 800,
-            "heading_deg": 82.0,
-        },
-        "stalls": [
-            {"id": k, "occupied": v, "p_occupied": 0.9 if v else 0.1} for k, v in stalls.items()
-        ],
-        "gaps": [],
-        "clusters": [],
-    }
 
 
 class Service:

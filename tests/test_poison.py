@@ -24,6 +24,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from fusion_msgs import make_msg
 
 from agent.backend.service import FusionService, ServiceConfig
 from agent.car.sinks.spool import SpoolSink, last_spooled_seq, read_spool, scan_spool
@@ -46,27 +47,6 @@ free_judged_occupied = 3
 turnover_per_h = 0.5
 """
 POISON_RECORD = bytes.fromhex("8181a1610102")  # {{"a": 1}: 2}
-
-
-def make_msg(vid: str, seq: int, t_end: float, stalls: dict[str, bool] | None = None) -> dict:
-    stalls = stalls if stalls is not None else {"A-001": True, "A-002": False}
-    return {
-        "schema": "parkagent.occupancy/1",
-        "vehicle_id": vid,
-        "seq": seq,
-        "segment": {
-            "id": f"{vid}-{seq:06d}",
-            "t_start": t_end - 40.0,
-            "t_end": t_end,
-            "points": 800,
-            "heading_deg": 82.0,
-        },
-        "stalls": [
-            {"id": k, "occupied": v, "p_occupied": 0.9 if v else 0.1} for k, v in stalls.items()
-        ],
-        "gaps": [],
-        "clusters": [],
-    }
 
 
 def signed(keys: dict, vid: str, seq: int, t_end: float) -> bytes:
