@@ -1,5 +1,5 @@
 """Messages for the fusion tests: the vehicles' keys, a stall model and a message maker
-(shared by tests/test_fusion_ingest.py and tests/test_fusion_overtime.py)."""
+(shared by the fusion, poison and service tests)."""
 
 from __future__ import annotations
 
