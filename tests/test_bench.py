@@ -62,6 +62,7 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         "latency p95 <= 200 ms",
         "/free within 300 m of a 20,000-stall map",
         "64 slots a cycle replay within 1.5x",
+        "issue 14: close -> message p95 <= 200 ms worker CPU, dense trip",
     ):
         lines = [ln for ln in out.splitlines() if target in ln]
         assert len(lines) == 2, target
@@ -241,6 +242,12 @@ def test_stage_table_times_every_stage_beside_the_baseline(tmp_path, capsys):
     for target in ("replay >= 300x real time, dense", "decoding >= 300,000", "NMEA parsing"):
         got = [ln for ln in lines if target in ln]
         assert len(got) == 2 and all(g.split()[0] in ("PASS", "FAIL") for g in got), target
+    # the dense trip says what it holds: all its mapped stalls passed, the map padded to
+    # 20,000, tens of objects a sensor cycle (--quick: its one aisle)
+    dense = next(ln for ln in lines if ln.strip().startswith("the dense trip:"))
+    m = re.search(r"([\d,]+) stalls passed of ([\d,]+) in the map.* median (\d+)", dense)
+    assert m and int(m[1].replace(",", "")) >= 40 and m[2] == "20,000", dense
+    assert int(m[3]) >= 20, dense
 
 
 def test_timed_replay_gives_the_same_messages_and_times_every_stage(small_trip):

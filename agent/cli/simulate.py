@@ -15,7 +15,7 @@ OVERRIDES = {
     "--occupancy": "share of stalls occupied, 0..1 (pilot: 13 of 17; lot 0.60-0.75; street "
     "0.55-0.85)",
     "--stalls": "pilot: stalls in the row (17); lot: stalls per row (20-25); street / long: "
-    "street stalls (36-45 / 40)",
+    "street stalls (36-45 / 40); dense: stalls passed (2000)",
     "--duration": "long: minimum driving time in seconds (1800)",
     "--traffic": "street / long: oncoming vehicles per minute (4-8 / 5)",
     "--back-rows": "lot: add the head-to-head rows behind each row (mapped as C-/D-)",
@@ -141,8 +141,9 @@ def run(args: argparse.Namespace) -> int:
         return _usage("--occupancy must be in 0..1")
     if args.speed_mph is not None and not 1.0 <= args.speed_mph <= 45.0:
         return _usage("--speed-mph must be in 1..45")
-    if args.stalls is not None and not 1 <= args.stalls <= 500:
-        return _usage("--stalls must be in 1..500")
+    most = 20_000 if args.scene == "dense" else 500  # dense: stalls passed, the others a row's
+    if args.stalls is not None and not 1 <= args.stalls <= most:
+        return _usage(f"--stalls must be in 1..{most}")
     if args.duration is not None and not 10.0 <= args.duration <= 6 * 3600.0:
         return _usage("--duration must be in 10..21600 seconds")
     if args.traffic is not None and not 0.0 <= args.traffic <= 60.0:

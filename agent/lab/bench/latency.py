@@ -19,6 +19,12 @@ report), the biggest segment the target speaks of. The slow pass's repeats the s
 places cycle after cycle, and the detector keeps one cycle per 0.1 m of travel
 (agent.car.detect.thinning); the loop's is driven at speed, where no cycle repeats another, and
 all of its points are worked.
+
+On issue 14's dense trip (agent.lab.sim.scenes.build_dense: 30-60 objects a sensor cycle)
+the front end's segments, one aisle each, hold more than 50,000 points. Each of those is
+also closed early, every ``split_to`` points (the first 50,000 points of a pass, the next
+50,000, ...: a segment cut at a points limit, its poses over its own time), so that the
+target's segments up to 50,000 points come from the trip itself rather than resampled.
 """
 
 from __future__ import annotations
@@ -64,6 +70,29 @@ def densified(segment, n: int, seed: int = 0):
     moved = dataclasses.replace(moved, x_m=moved.x_m + jitter[:, 0], y_m=moved.y_m + jitter[:, 1])
     order = np.argsort(moved.t, kind="stable")
     return Segment(segment.index, moved.take(order), segment.poses, "densified")
+
+
+def pieces(segment, n: int) -> list:
+    """The segment closed every ``n`` points: consecutive pieces of at most ``n`` points
+    (in time order), each with the poses that bracket its time (at least two)."""
+    pts = segment.points
+    m = len(pts)
+    if n <= 0 or m <= n:
+        return []
+    order = np.argsort(pts.t, kind="stable")
+    pt = segment.poses.t
+    out = []
+    for k, a in enumerate(range(0, m, n)):
+        part = pts.take(order[a : a + n])
+        lo = max(0, int(np.searchsorted(pt, part.t.min(), "right")) - 1)
+        hi = min(len(pt), int(np.searchsorted(pt, part.t.max(), "left")) + 1)
+        if hi - lo < 2:  # a piece within one pose step: the two poses around it
+            hi = min(len(pt), lo + 2)
+            lo = max(0, hi - 2)
+        out.append(
+            Segment(segment.index * 1000 + k, part, segment.poses.take(slice(lo, hi)), "split")
+        )
+    return out
 
 
 def _segments(trip_dir: str):
@@ -130,6 +159,9 @@ def child(args: dict, emit) -> None:
         big = max(segs, key=lambda s: len(s.points))
         if n_max > len(big.points):
             runs.append((proc, proj, densified(big, n_max), name))
+        split_to = int(args.get("split_to") or 0)
+        for seg in segs if split_to else []:
+            runs.extend((proc, proj, piece, name) for piece in pieces(seg, split_to))
     if not runs:
         emit({"kind": "result", "samples": []})
         return
@@ -174,12 +206,21 @@ def child(args: dict, emit) -> None:
     emit({"kind": "result", "samples": samples, "live_steps": load.steps if load else 0})
 
 
-def run(trips: list[Path], live_trip: Path | None, densify_to: int, repeats: int, settings):
+def run(
+    trips: list[Path],
+    live_trip: Path | None,
+    densify_to: int,
+    repeats: int,
+    settings,
+    split_to: int = 0,
+):
+    """``split_to``: the trips' segments also closed every so many points (0: not)."""
     args = {
         "trips": [str(t) for t in trips],
         "live_trip": str(live_trip) if live_trip else None,
         "densify_to": densify_to,
         "repeats": repeats,
+        "split_to": split_to,
     }
     return run_task("latency", args, settings)
 

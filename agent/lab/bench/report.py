@@ -32,8 +32,12 @@ from agent.lab.bench import (
 )
 from agent.lab.bench.proc import ChildError, ChildSettings, default_cpu, openblas_policy, run_task
 from agent.lab.bench.trips import (
+    DENSE_MAP_STALLS,
+    DENSE_PASSED,
+    DENSE_QUICK_PASSED,
     SimSpec,
     default_work_dir,
+    dense_figures,
     dense_trip,
     shipped_trips,
     simulated_trip,
@@ -44,6 +48,9 @@ SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars", "
 TARGET_DENSE_X = 300.0
 TARGET_DECODE_FPS = 300_000.0
 TARGET_NMEA_LPS = 100_000.0
+# issue 14 item 3: the dense trip's segments closed every so many points for the target
+DENSE_SPLIT = 50_000
+DENSE_SPLIT_QUICK = 10_000  # --quick: the one aisle's segment in a few pieces
 
 
 @dataclass
@@ -390,9 +397,9 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         f"{'worker CPU p50':>14}  {'p95':>8}  {'max':>8}"
     )
 
-    def row(label: str, sel: list[dict]) -> None:
-        w = latency.summarize(sel)
-        c = latency.summarize(sel, key="cpu_s")
+    def row(label: str, sel: list[dict], max_points: int = 50_000) -> None:
+        w = latency.summarize(sel, max_points)
+        c = latency.summarize(sel, max_points, key="cpu_s")
         rep.line(
             f"    {label:<16} {w['n']:>4}  {_fmt_s(w['p50_s']):>8}  {_fmt_s(w['p95_s']):>8}  "
             f"{_fmt_s(w['max_s']):>8}   {_fmt_s(c['p50_s']):>14}  {_fmt_s(c['p95_s']):>8}  "
@@ -422,6 +429,52 @@ def section_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> N
         c.get("pass"),
         f"p95 {_fmt_s(c.get('p95_s'))} CPU, {_fmt_s(w.get('p95_s'))} wall; "
         f"p50 {_fmt_s(c.get('p50_s'))} CPU",
+    )
+    _dense_latency(cfg, settings, rep, row)
+
+
+def _dense_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report, row) -> None:
+    """Issue 14 item 3: the same latency on the dense trip's own segments, and on them closed
+    every DENSE_SPLIT points (the trip's aisles give segments of more than that)."""
+    passed = DENSE_QUICK_PASSED if cfg.quick else DENSE_PASSED
+    split = DENSE_SPLIT_QUICK if cfg.quick else DENSE_SPLIT
+    trip = dense_trip(cfg.work_dir, passed)
+    rep.line(
+        f"    dense trip ({passed:,} stalls, 30-60 objects a sensor cycle; the live load its "
+        f"own bus): the agent's segments, and each one over {split:,} points closed again "
+        f"every {split:,} points; the free-space judgement included"
+    )
+    samples = latency.run([trip], trip, 0, 1, settings, split_to=split)["samples"]
+    whole = [x for x in samples if x["reason"] != "split"]
+    parts = [x for x in samples if x["reason"] == "split"]
+    small = [x for x in whole if x["points"] <= split]
+    if small:
+        row(f"segments <={split // 1000}k", small)
+    if parts:
+        row(f"closed every {split // 1000}k"[:16], parts)
+    big = [x for x in whole if x["points"] > split]
+    if big:
+        row(f"segments >{split // 1000}k", big, max_points=10**9)  # shown, not in the target
+    sel = small + parts
+    c = latency.summarize(sel, split, key="cpu_s")
+    w = latency.summarize(sel, split)
+    if c["n"]:
+        row(f"all <= {split:,}", sel)
+    pts = [x["points"] for x in whole]
+    rep.line(
+        f"    ({len(whole)} segment{'s' * (len(whole) != 1)} of {min(pts, default=0):,} to "
+        f"{max(pts, default=0):,} "
+        f"points (the largest shown apart, not in the target), {len(parts)} closed at "
+        f"{split:,} points)"
+    )
+    rep.target(
+        f"issue 14: close -> message p95 <= 200 ms worker CPU, dense trip, segments up to "
+        f"{split:,} points",
+        c.get("pass"),
+        f"p95 {_fmt_s(c.get('p95_s'))} CPU over {c['n']} segments of up to "
+        f"{c.get('points_max', 0):,} points, {_fmt_s(w.get('p95_s'))} wall"
+        if c["n"]
+        else "no segments",
     )
 
 
@@ -476,16 +529,16 @@ def section_radars(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> No
 
 
 def section_stages(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
-    dense_s = 120.0 if cfg.quick else 1200.0
+    passed = DENSE_QUICK_PASSED if cfg.quick else DENSE_PASSED
     rep.line()
     rep.line(
         "(g) Where a replay's time goes (issue 14): CPU ms per stage, per segment and per "
         "1,000 points, the agent beside the baseline, one child each on one core"
     )
     rep.line(
-        f"    trips: the shipped lot, and a dense one: the long scene for {dense_s / 60:g} min "
-        f"with its map padded to {dense_trip.__defaults__[1]:,} stalls it never passes"
-        + (" (--quick: 2 min)" if cfg.quick else "")
+        "    trips: the shipped lot, and the dense one: the simulator's dense lot (a serpentine "
+        f"through its aisles, {passed:,} stalls) with its map padded to {DENSE_MAP_STALLS:,} "
+        "stalls" + (" (--quick: one aisle)" if cfg.quick else "")
     )
     cap = 15.0 if cfg.quick else None
     rep.line(
@@ -495,13 +548,28 @@ def section_stages(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> No
     )
     shipped = {p.name: p for p in shipped_trips()}
     trips = [(f"lot ({'shipped'})", shipped["lot"])] if "lot" in shipped else []
-    trips.append(("dense (simulated)", dense_trip(cfg.work_dir, dense_s)))
+    dense = dense_trip(cfg.work_dir, passed)
+    trips.append(("dense (simulated)", dense))
     for label, path in trips:
+        if label.startswith("dense"):
+            _dense_line(rep, dense_figures(path))
         o = stage_times.run(path, settings)
         b = stage_times.run(path, settings, baseline=True, max_wall_s=cfg.limit_s, max_trip_s=cap)
         _stage_table(rep, label, o, b)
         if label.startswith("dense"):
             _stage_targets(rep, o)
+
+
+def _dense_line(rep: Report, f: dict) -> None:
+    """What the dense trip holds, so that the reader sees it is the trip issue 14 asks for."""
+    q = f["objects_per_cycle"]
+    rep.line(
+        f"    the dense trip: {f['driving_s'] / 60:.1f} min of driving, {f['stalls_passed']:,} "
+        f"stalls passed of {f['map_stalls']:,} in the map; objects a sensor cycle: mean "
+        f"{q.get('mean', 0):.1f}, median {q.get('p50', 0):.0f}, p5-p95 {q.get('p5', 0):.0f}-"
+        f"{q.get('p95', 0):.0f}, max {q.get('max', 0)} ({f['cycles']:,} cycles, "
+        f"{f['can_frames']:,} CAN frames)"
+    )
 
 
 def _stage_table(rep: Report, label: str, o: dict, b: dict) -> None:
@@ -517,12 +585,14 @@ def _stage_table(rep: Report, label: str, o: dict, b: dict) -> None:
         return "-" if x is None else (f"{x:,.1f}" if x < 100 else f"{x:,.0f}")
 
     speed = o["covered_s"] / o["total_s"] if o["total_s"] > 0 else None
+    b_speed = b["covered_s"] / b["total_s"] if b["total_s"] > 0 else None
+    ratio = speed / b_speed if speed and b_speed else None
     rep.line(
         f"    {label}: {o['segments']} segments, {o['points']:,} points, {o['frames']:,} "
         f"frames, {o['nmea_lines']:,} NMEA lines; ours {_fmt_s(o['total_s'])} "
         f"({_fmt_x(speed)} real time); baseline {_fmt_s(b['total_s'])} over "
-        f"{b['covered_s']:.0f} s of driving{' (capped)' if b['capped'] else ''}, "
-        f"{b['segments']} segments"
+        f"{b['covered_s']:.0f} s of driving{' (capped)' if b['capped'] else ''} "
+        f"({_fmt_x(b_speed)} real time), {b['segments']} segments; ours/base {_fmt_x(ratio)}"
     )
     rep.line(
         f"      {'stage':<14} {'ours/seg':>10} {'ours/1k pts':>12}  {'base/seg':>10} "

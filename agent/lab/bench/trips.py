@@ -9,6 +9,8 @@ simulator's sources and the DBC, so that a changed simulator never reuses a stal
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
 import shutil
 import subprocess
@@ -97,16 +99,19 @@ def simulated_trip(spec: SimSpec, work_dir: Path) -> Path:
 
 
 DENSE_MAP_STALLS = 20_000
+DENSE_PASSED = 2_000  # stalls the dense trip passes (issue 14)
+DENSE_QUICK_PASSED = 40  # --quick: one aisle through both blocks, ~40 s of driving
 
 
-def dense_trip(work_dir: Path, duration_s: float = 1200.0, stalls: int = DENSE_MAP_STALLS) -> Path:
-    """Issue 14's dense trip: the long scene (street and lot laps, hedges, curbs, traffic)
-    driven for ``duration_s``, its map padded to ``stalls`` stalls with a town's worth of
-    mapped rows around it that the trip never passes (the map's index is what they load)."""
-    import json
-
+def dense_trip(
+    work_dir: Path, passed: int = DENSE_PASSED, stalls: int = DENSE_MAP_STALLS, seed: int = 3
+) -> Path:
+    """Issue 14's dense trip: the simulator's dense lot (agent.lab.sim.scenes.build_dense: a
+    serpentine through every aisle, ``passed`` stalls, 30-60 objects a sensor cycle), its map
+    padded to ``stalls`` stalls with a town's worth of mapped rows that the trip never passes
+    (the map's index is what they load)."""
     base = simulated_trip(
-        SimSpec("long", seed=3, duration_s=duration_s, label=f"dense{duration_s:g}s"), work_dir
+        SimSpec("dense", seed=seed, stalls=passed, label=f"passed{passed}"), work_dir
     )
     out = Path(work_dir) / f"{base.name}-map{stalls}"
     if (out / "map.geojson").is_file():
@@ -125,11 +130,25 @@ def dense_trip(work_dir: Path, duration_s: float = 1200.0, stalls: int = DENSE_M
     return out
 
 
+def dense_figures(trip: Path) -> dict:
+    """What makes the trip dense, from its simulation.json and map: driving time, stalls
+    passed, stalls in the map, objects per sensor cycle (mean, p5, p50, p95, max)."""
+    meta = json.loads((Path(trip) / "simulation.json").read_text())
+    fc = json.loads((Path(trip) / "map.geojson").read_text())
+    c = meta["counts"]
+    return {
+        "driving_s": meta["driving_s"],
+        "stalls_passed": c["stalls_passed"],
+        "map_stalls": len(fc["features"]),
+        "objects_per_cycle": c.get("objects_per_cycle", {}),
+        "cycles": c["radar_cycles"],
+        "can_frames": c["can_frames"],
+    }
+
+
 def _padding_stalls(features: list[dict], n: int) -> list[dict]:
     """``n`` perpendicular stalls (2.7 x 5.5 m) in rows of 50 on a grid 300 m to 3 km from
     the mapped ones, double rows 20 m apart: mapped, never passed."""
-    import math
-
     lon0 = min(c[0] for f in features for c in f["geometry"]["coordinates"][0])
     lat0 = min(c[1] for f in features for c in f["geometry"]["coordinates"][0])
     m_lat = 1.0 / 111_320.0  # degrees per metre

@@ -13,7 +13,8 @@ Frames are encoded through the project's DBC (vectorized with agent.car.radar.bi
 trip at once). The six sensors share one 500 kbit/s bus, so their bursts interleave and a
 frame waits for the one before it: the receive time is when the frame's last bit is on
 the wire (with the bit-stuffing overhead), on the host's clock, plus the driver's small
-timestamp jitter.
+timestamp jitter. When the sensors name their channels (the dense scene: 30-60 objects a
+cycle fill a bus each), every sensor's frames queue on its own bus.
 """
 
 from __future__ import annotations
@@ -93,13 +94,16 @@ def build_frames(
     rng: np.random.Generator,
     params: BusParams | None = None,
     dbc_path=None,
+    channel_of: dict[int, str] | None = None,
 ) -> Frames:
-    """All frames of the trip, sorted by receive time (host clock = UTC + host_offset_s)."""
+    """All frames of the trip, sorted by receive time (host clock = UTC + host_offset_s).
+    ``channel_of``: each sensor's bus (None: one bus for all)."""
     P = params or BusParams()
     D = _Db(dbc_path)
     sensors = np.unique(cycles.sensor)
     parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    # (t_nominal, order key, can_id, dlc, data)
+    # (t_nominal, order key, can_id, dlc, data); part_sensor: the sensor of each part
+    part_sensor: list[int] = []
     t_first = (
         cycles.t_meas + P.processing_s + rng.normal(0, P.processing_jitter_s, cycles.t_meas.size)
     )
@@ -119,6 +123,7 @@ def build_frames(
         if "InterfaceVersion" in lay:
             raw["InterfaceVersion"] = np.ones(ci.size, np.int64)
         data = lay.pack_raw(raw, ci.size)
+        part_sensor.append(int(s))
         parts.append(
             (
                 t_first[ci],
@@ -139,6 +144,7 @@ def build_frames(
             data = lay.pack(_fields(name, reports, ri), ri.size)
             # The frame's place in its cycle: status first, then block by block.
             j = 1 + block * n_obj[rc] + rank[ri]
+            part_sensor.append(int(s))
             parts.append(
                 (
                     t_first[rc],
@@ -164,6 +170,7 @@ def build_frames(
             data = lay.pack(phys, tv.size)
             if "SpeedDirection" in lay:
                 data = data | lay.pack_raw({"SpeedDirection": direction}, tv.size)
+            part_sensor.append(int(s))
             parts.append(
                 (
                     tv + k * 0.0006 + m * 0.0003,
@@ -186,6 +193,7 @@ def build_frames(
                 "SendExtInfoCfg": int(P.extended),
             }
             data = lay.pack({k2: v2 for k2, v2 in vals.items() if k2 in lay}, ts.size)
+            part_sensor.append(int(s))
             parts.append(
                 (
                     ts,
@@ -199,6 +207,7 @@ def build_frames(
         if lay is not None:
             vals = {"MajorRelease": 4, "MinorRelease": 30, "PatchLevel": 1}
             data = lay.pack({k2: v2 for k2, v2 in vals.items() if k2 in lay}, ts.size)
+            part_sensor.append(int(s))
             parts.append(
                 (
                     ts + 0.001,
@@ -213,21 +222,41 @@ def build_frames(
     can_id = np.concatenate([p[2] for p in parts]).astype(np.int64)
     dlc = np.concatenate([p[3] for p in parts]).astype(np.int64)
     data = np.concatenate([p[4] for p in parts])
+    names: tuple[str, ...] = ("can0",)
+    chan = np.zeros(t_nom.size, np.int64)
+    if channel_of:
+        names = tuple(sorted(set(channel_of.values())))
+        code = [names.index(channel_of[s]) for s in part_sensor]
+        chan = np.concatenate([np.full(p[0].size, c) for p, c in zip(parts, code, strict=True)])
     order = np.lexsort((key, t_nom))
-    t_nom, can_id, dlc, data = t_nom[order], can_id[order], dlc[order], data[order]
-    # One bus: a frame starts when it is ready and the bus is free. With c = the cumulative
+    t_nom, can_id, dlc, data, chan = (
+        t_nom[order], can_id[order], dlc[order], data[order], chan[order]
+    )  # fmt: skip
+    # Each bus: a frame starts when it is ready and the bus is free. With c = the cumulative
     # duration before frame i, start_i - c_i = max over j <= i of (ready_j - c_j).
     dur = _frame_time_s(dlc)
-    c = np.concatenate([[0.0], np.cumsum(dur)[:-1]])
-    start = np.maximum.accumulate(t_nom - c) + c
-    t_rx = start + dur + host_offset_s + rng.uniform(0, P.host_jitter_s, t_nom.size)
-    t_rx = np.maximum.accumulate(t_rx)
+    jitter = rng.uniform(0, P.host_jitter_s, t_nom.size)
+    t_rx = np.empty(t_nom.size)
+    for b in range(len(names)):
+        on = np.flatnonzero(chan == b)
+        c = np.concatenate([[0.0], np.cumsum(dur[on])[:-1]])
+        start = np.maximum.accumulate(t_nom[on] - c) + c
+        t_rx[on] = np.maximum.accumulate(start + dur[on] + host_offset_s + jitter[on])
+    if len(names) > 1:  # the buses' frames as the host receives them, in time order
+        order = np.argsort(t_rx, kind="stable")
+        t_rx, can_id, dlc, data, chan = (
+            t_rx[order], can_id[order], dlc[order], data[order], chan[order]
+        )  # fmt: skip
     # Zero the payload bytes beyond each frame's DLC (the DBC lengths are < 8 for some).
     data = np.where(np.arange(8)[None, :] < dlc[:, None], data, 0).astype(np.uint8)
     if P.drop_prob > 0:
         keep = rng.random(t_rx.size) >= P.drop_prob
-        t_rx, can_id, dlc, data = t_rx[keep], can_id[keep], dlc[keep], data[keep]
-    return Frames(t_rx, can_id, dlc, data)
+        t_rx, can_id, dlc, data, chan = (
+            t_rx[keep], can_id[keep], dlc[keep], data[keep], chan[keep]
+        )  # fmt: skip
+    if len(names) == 1:
+        return Frames(t_rx, can_id, dlc, data, channels=names)
+    return Frames(t_rx, can_id, dlc, data, channel=chan, channels=names)
 
 
 def _fields(name: str, r: RadarReports, i: np.ndarray) -> dict[str, np.ndarray]:

@@ -27,9 +27,19 @@ _MOUNTS = (
 )
 
 
-def probe_vehicle(vehicle_id: str = "sim-probe-01") -> VehicleConfig:
+def probe_vehicle(vehicle_id: str = "sim-probe-01", own_buses: bool = False) -> VehicleConfig:
+    """The probe; ``own_buses``: each radar on a CAN bus of its own (can0..can5), as a car
+    wires sensors that report more objects than one shared 500 kbit/s bus carries."""
     sensors = tuple(
-        SensorMount(id=i, x_m=x, y_m=y, yaw_deg=yaw, fov_deg=SRR_FOV_DEG, range_m=SRR_RANGE_M)
+        SensorMount(
+            id=i,
+            x_m=x,
+            y_m=y,
+            yaw_deg=yaw,
+            fov_deg=SRR_FOV_DEG,
+            range_m=SRR_RANGE_M,
+            channel=f"can{i}" if own_buses else None,
+        )  # fmt: skip
         for i, x, y, yaw in _MOUNTS
     )
     # The GPS antenna is on the roof, a little behind the centroid.

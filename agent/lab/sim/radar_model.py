@@ -25,8 +25,12 @@ raw radar sees:
 * False objects: ground clutter, curb returns (curbs are the typical stationary clutter of
   a parking scene) and multipath ghosts behind real reflectors at 1.4-2x their range, the
   more the flatter the mirror (a wall three times a car's rate).
-* At most 32 objects per sensor and cycle: the nearest are kept, as the sensor sorts by
-  range.
+* At most 32 objects per sensor and cycle (``max_objects``): the nearest are kept, as the
+  sensor sorts by range.
+* Optionally (``scatter_spacing_m``, the dense scene's setting) a body is resolved into
+  several objects, one per so many metres of the outline it shows (bumper corners, wheel
+  houses, mirrors, a hedge's clumps), each detected, occluded and tracked on its own: what
+  a near-range sensor reports in a crowded lot when its tracker does not merge them.
 * DynProp from the object's own motion relative to the probe's direction (stationary /
   moving / oncoming / crossing / stopped), with a few mislabels and "stationary candidate"
   for young tracks; ProbOfExist grows with the track's age; IDs are track ids, stable while
@@ -96,6 +100,10 @@ class RadarParams:
     ground_clutter_per_cycle: float = 0.20
     curb_clutter_per_m: float = 0.012  # per metre of curb within range, per cycle
     max_objects: int = 32
+    # A body resolved into several objects along the outline it shows: one per this many
+    # metres (0: one object per body, the tracker's usual), at most scatter_max more.
+    scatter_spacing_m: float = 0.0
+    scatter_max: int = 12
     coast_cycles: int = 3  # a track survives this many cycles without a detection
     chunk_s: float = 8.0
 
@@ -145,6 +153,14 @@ _KIND_GHOST = {
     KIND_MOTORCYCLE: 0.5,
 }
 _OCCLUDER_MIN_HALF_M = 0.25  # an object narrower than 0.5 m casts no shadow worth modelling
+# What RadarParams.scatter_spacing_m resolves into several objects: bodies with an outline
+# (poles, signs, people stay one point).
+_SCATTER_KINDS = (
+    KIND_CAR, KIND_TRUCK, KIND_MOTORCYCLE, KIND_HEDGE, KIND_WALL, KIND_FENCE, KIND_BUSH,
+)  # fmt: skip
+# A report's place on its body in the track key (truth * stride + sub): 0 the nearest point,
+# 1 a split track, 2.. the scatterers; scatter_max stays below it.
+_SUB_STRIDE = 64
 
 
 @dataclass
@@ -315,9 +331,9 @@ def _occluded(pc, px, py, pobj, pairs: _Pairs, occl_mask: np.ndarray) -> np.ndar
     return out
 
 
-def _silhouette_points(p: _Pairs, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points along the visible outline (extreme corner -> nearest corner -> other extreme
-    corner), at the given fractions of its length: (n, k) arrays."""
+def _silhouette(p: _Pairs):
+    """The visible outline of each rectangle: its extreme corner a, nearest corner m, other
+    extreme corner c, and the lengths |m - a|, |c - m|."""
     lx = np.stack([p.hl, -p.hl, -p.hl, p.hl], -1)
     ly = np.stack([p.hw, p.hw, -p.hw, -p.hw], -1)
     X = p.cx[:, None] + p.ca[:, None] * lx - p.sa[:, None] * ly
@@ -329,9 +345,16 @@ def _silhouette_points(p: _Pairs, fractions: np.ndarray) -> tuple[np.ndarray, np
     a = np.stack([X[n, i_min], Y[n, i_min]], -1)
     m = np.stack([X[n, i_near], Y[n, i_near]], -1)
     c = np.stack([X[n, i_max], Y[n, i_max]], -1)
-    l1 = np.linalg.norm(m - a, axis=1)
-    l2 = np.linalg.norm(c - m, axis=1)
-    s = fractions[None, :] * (l1 + l2)[:, None]
+    return a, m, c, np.linalg.norm(m - a, axis=1), np.linalg.norm(c - m, axis=1)
+
+
+def _silhouette_points(p: _Pairs, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the visible outline (extreme corner -> nearest corner -> other extreme
+    corner), at the given fractions of its length: (n, k) arrays (``fractions`` (k,), the
+    same for every rectangle, or (n, k))."""
+    a, m, c, l1, l2 = _silhouette(p)
+    fr = fractions if fractions.ndim == 2 else fractions[None, :]
+    s = fr * (l1 + l2)[:, None]
     f1 = np.clip(s / np.maximum(l1, 1e-9)[:, None], 0, 1)
     f2 = np.clip((s - l1[:, None]) / np.maximum(l2, 1e-9)[:, None], 0, 1)
     first = s <= l1[:, None]
@@ -552,7 +575,8 @@ class RadarSimulator:
         edge = 1.0 - 0.45 * np.clip((np.abs(az1) / half - 0.7) / 0.3, 0, 1)
         r50 = rmax * 1.25 * 10 ** ((rcs_now - 10.0) / 60.0)
         p_range = 1.0 / (1.0 + np.exp((r1 - r50) / (0.12 * r50)))
-        detected = visible & (rng.random(n) < p0 * edge * p_range)
+        p_det = p0 * edge * p_range
+        detected = visible & (rng.random(n) < p_det)
         # A second report on the same vehicle (a split track), mostly long vehicles.
         long_body = np.isin(p.kind, (KIND_CAR, KIND_TRUCK))
         p_split = np.where(long_body, np.where(p.hl > 2.6, 2.5, 1.0) * P.split_prob, 0.0)
@@ -603,10 +627,11 @@ class RadarSimulator:
             far = np.hypot(SX - PX[first], SY - PY[first]) > 1.0
             ok &= far
             si, SX, SY = si[ok], SX[ok], SY[ok]
-        idx = np.concatenate([di, si])
-        X = np.concatenate([PX, SX])
-        Y = np.concatenate([PY, SY])
-        split_flag = np.concatenate([np.zeros(di.size, bool), np.ones(si.size, bool)])
+        ci_, CX, CY, c_sub = self._scatterers(p, di, p_det, half, rmax, occluder, rng)
+        idx = np.concatenate([di, si, ci_])
+        X = np.concatenate([PX, SX, CX])
+        Y = np.concatenate([PY, SY, CY])
+        sub = np.concatenate([np.zeros(di.size, np.int64), np.ones(si.size, np.int64), c_sub])
         real = {
             "cyc": p.cyc[idx],
             "x": X,
@@ -619,13 +644,40 @@ class RadarSimulator:
             "rcs": rcs_now[idx],
             "moving": p.moving[idx],
             "truth": p.obj[idx],
-            "split": split_flag,
+            "sub": sub,
             "heading": np.arctan2(p.sa[idx], p.ca[idx]),
             "len": 2 * p.hl[idx],
             "wid": 2 * p.hw[idx],
         }
         clutter = self._clutter(cyc, S, p, occluder, rng)
         return {"real": real, "clutter": clutter}
+
+    def _scatterers(self, p: _Pairs, di, p_det, half, rmax, occluder, rng):
+        """RadarParams.scatter_spacing_m: more objects along the visible outline of each
+        detected body (``di``), evenly spread with a little jitter, each detected with its
+        body's probability, in view and not occluded. Returns (pair index, x, y, sub)."""
+        P = self.params
+        none = (np.empty(0, np.int64), np.empty(0), np.empty(0), np.empty(0, np.int64))
+        if P.scatter_spacing_m <= 0 or di.size == 0:
+            return none
+        bi = di[np.isin(p.kind[di], _SCATTER_KINDS)]
+        if bi.size == 0:
+            return none
+        _, _, _, l1, l2 = _silhouette(p.take(bi))
+        k_max = min(int(P.scatter_max), _SUB_STRIDE - 2)
+        k = np.minimum(np.floor((l1 + l2) / P.scatter_spacing_m), k_max).astype(np.int64)
+        rep = np.repeat(np.arange(bi.size), k)
+        if rep.size == 0:
+            return none
+        j = np.arange(rep.size) - np.repeat(np.cumsum(k) - k, k)
+        frac = (j + 0.5 + rng.uniform(-0.35, 0.35, rep.size)) / k[rep]
+        rows = bi[rep]
+        qx, qy = _silhouette_points(p.take(rows), frac[:, None])
+        qx, qy = qx[:, 0], qy[:, 0]
+        ok = _in_view(qx, qy, half[rows], rmax[rows]) & (rng.random(rows.size) < p_det[rows])
+        o = np.flatnonzero(ok)
+        o = o[~_occluded(p.cyc[rows[o]], qx[o], qy[o], p.obj[rows[o]], p, occluder)]
+        return rows[o], qx[o], qy[o], 2 + j[o]
 
     def _clutter(self, cyc, S, p: _Pairs, occluder, rng) -> dict:
         """Ground and curb returns in the cycles ``cyc`` (not behind cars)."""
@@ -730,7 +782,7 @@ class RadarSimulator:
         return self._finish(t, si, kseq, mcount, S, real, clut, rng)
 
     def _finish(self, t, si, kseq, mcount, S, real, clut, rng):
-        """Measurement noise, ghosts, the 32-object cap, track ages and ids, the fields."""
+        """Measurement noise, ghosts, the object cap, track ages and ids, the fields."""
         P = self.params
         half = S["half"]
         # Noise on the real targets in polar coordinates, as the radar measures.
@@ -763,7 +815,7 @@ class RadarSimulator:
         moving = np.concatenate([real["moving"], np.zeros(nc, bool), real["moving"][g]])
         vgx = np.concatenate([real["vgx"], np.zeros(nc), real["vgx"][g]])
         vgy = np.concatenate([real["vgy"], np.zeros(nc), real["vgy"][g]])
-        split = np.concatenate([real["split"], np.zeros(nc, bool), np.zeros(g.size, bool)])
+        sub = np.concatenate([real["sub"], np.zeros(nc + g.size, np.int64)])
         rcs_mean = np.concatenate(
             [real["rcs"], rng.normal(-10.0, 3.0, nc), real["rcs"][g] - rng.uniform(8, 14, g.size)]
         )
@@ -777,7 +829,7 @@ class RadarSimulator:
         heading = np.concatenate([real["heading"], np.zeros(nc + g.size)])
         length = np.concatenate([real["len"], np.full(nc + g.size, 0.2)])
         width = np.concatenate([real["wid"], np.full(nc + g.size, 0.2)])
-        # The sensor keeps its 32 nearest objects, sorted by range.
+        # The sensor keeps its max_objects nearest objects, sorted by range.
         rng_m = np.hypot(dl, dt)
         order = np.lexsort((rng_m, cyc))
         cyc_s = cyc[order]
@@ -796,7 +848,7 @@ class RadarSimulator:
             "moving": moving,
             "vgx": vgx,
             "vgy": vgy,
-            "split": split,
+            "sub": sub,
             "rcs": rcs_mean,
             "tx": true_x,
             "ty": true_y,
@@ -807,7 +859,7 @@ class RadarSimulator:
         sel = {k: a[order] for k, a in sel.items()}
         m = sel["cyc"].size
         # Tracks: the same object seen by the same sensor with at most coast_cycles gaps.
-        key = np.where(sel["is_real"], sel["truth"] * 2 + sel["split"], -1 - np.arange(m))
+        key = np.where(sel["is_real"], sel["truth"] * _SUB_STRIDE + sel["sub"], -1 - np.arange(m))
         sens = si[sel["cyc"]]
         kk = kseq[sel["cyc"]]
         o = np.lexsort((kk, key, sens))
@@ -932,7 +984,7 @@ def _allocate_ids(run_sensor: np.ndarray, first: np.ndarray, last: np.ndarray) -
         for j, f0, l0 in zip(idx.tolist(), fl, ll, strict=True):
             while busy and busy[0][0] < f0:
                 heapq.heappush(free, heapq.heappop(busy)[1])
-            if not free:  # more than 256 live tracks: cannot happen with 32 per cycle
+            if not free:  # more than 256 live tracks: the oldest id is reused
                 heapq.heappush(free, heapq.heappop(busy)[1])
             i = heapq.heappop(free)
             out[j] = i

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from agent.lab.sim.background import (
+    BACK_TO_BACK_GAP_M,
     PERIMETER_GAP_M,
     STRIP_TREE_MIN_GAP_M,
     Backdrop,
@@ -56,6 +57,7 @@ from agent.lab.sim.world import (
     KIND_POLE,
     KIND_SIGN,
     KIND_TREE,
+    KIND_WALL,
     Frame,
     Mover,
     Stall,
@@ -127,6 +129,7 @@ class Scene:
     ego_length_m: float = PROBE_LENGTH_M
     ego_width_m: float = PROBE_WIDTH_M
     habits: Habits | None = None  # how the place parks (the fleet parks its arrivals so)
+    radar: dict = field(default_factory=dict)  # RadarParams the scene's sensors differ by
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -494,16 +497,23 @@ def _lot_rows(
     t_span: tuple[float, float],
     prefix: str = "",
     bg: Background | None = None,
+    backdrops: tuple[Backdrop, Backdrop] | None = None,
+    neighbours: tuple[bool, bool] = (False, False),
 ) -> float:
     """Two rows facing an aisle along local +x (aisle centre on y = 0): row A on the right,
     row B on the left, optional head-to-head rows C (behind A) and D (behind B), and with
-    background what stands behind A and B and on the islands. Returns the x where the rows
-    end."""
+    background what stands behind A and B and on the islands. ``backdrops``: what stands
+    behind A and B, given (else drawn); ``neighbours``: that one is the next aisle's own row,
+    laid with it (here only its room behind the head line counts). Returns the x where the
+    rows end."""
     half = aisle_w / 2
     turnover = opt.turnover_per_h
     forced = opt.back_rows  # the old --back-rows: mapped rows C and D 0.3 m behind A and B
-    bd_a = draw_backdrop(bg.rng, occ) if bg and not forced else None
-    bd_b = draw_backdrop(bg.rng, occ) if bg and not forced else None
+    if backdrops is not None and bg:
+        bd_a, bd_b = backdrops
+    else:
+        bd_a = draw_backdrop(bg.rng, occ) if bg and not forced else None
+        bd_b = draw_backdrop(bg.rng, occ) if bg and not forced else None
     FA = F.compose(0.0, -half, 0.0)
     perpendicular_row(
         L,
@@ -576,8 +586,9 @@ def _lot_rows(
         L.curb(F, x_end + 0.6, side * (half + 0.3), x_end + 0.6, side * (half + 5.5))
     if bg:
         # (the old --back-rows laid rows C and D itself: nothing more stands behind them)
-        for F_row, bd, name, n in ((FA, bd_a, "C", n_a), (FB, bd_b, "D", n_b)):
-            if bd is not None:
+        behind = ((FA, bd_a, "C", n_a, neighbours[0]), (FB, bd_b, "D", n_b, neighbours[1]))
+        for F_row, bd, name, n, laid in behind:
+            if bd is not None and not laid:
                 _lay_backdrop(
                     L, F_row, bg, bd, prefix + name, n, stall_w, t_span=t_span,
                     turnover_per_h=turnover,
@@ -1263,12 +1274,184 @@ def build_long(opt: SceneOptions) -> Scene:
     )
 
 
+# ------------------------------------------------------------------------ dense
+
+# Issue 14's dense trip: a big surface lot (a mall's) in two blocks of aisles, driven as a
+# serpentine so that every row is passed once, ~20 minutes and ~2,000 stalls by default.
+DENSE_STALLS = 2000  # stalls passed (SceneOptions.stalls overrides)
+DENSE_ROW_MAX = 27  # stalls a row at most: lots break their rows with islands and cross aisles
+DENSE_OCCUPANCY = (0.75, 0.9)  # a busy lot on a weekday afternoon
+DENSE_END_ZONE_M = 6.15  # a row's end to the cross aisle's centre: a 2.5 m island, half an aisle
+DENSE_TURN_R_M = 5.5  # the probe's turns between the aisles and the cross aisles
+DENSE_LANE_M = 0.9  # the probe keeps this far right of an aisle's centre
+DENSE_ONCOMING = 0.3  # share of aisles with a car coming the other way
+DENSE_PEDESTRIAN = 0.3  # share of aisles with someone walking along it
+DENSE_SIGN = 0.5  # share of a row's ends with a sign (stop, one way, no parking)
+# What its sensors report in such a lot (agent.lab.sim.radar_model.RadarParams): each body
+# resolved into objects every 0.5 m of the outline it shows, the pavement's and curbs'
+# clutter of a busy lot, 64 objects a cycle (the DBC's NofObjects holds 255, an ARS408's
+# object list up to 100; 64 objects with their quality and extended frames take ~46 ms of
+# a 60-72 ms cycle on a 500 kbit/s bus: each sensor is on its own bus, see probe_vehicle).
+DENSE_RADAR = {
+    "scatter_spacing_m": 0.18,
+    "scatter_max": 30,
+    "max_objects": 64,
+    "ground_clutter_per_cycle": 8.0,
+    "curb_clutter_per_m": 0.2,
+}
+
+
+def build_dense(opt: SceneOptions) -> Scene:
+    """A dense lot for the benchmarks: two blocks of 2 x N aisles with rows of up to 27
+    perpendicular stalls on both sides (75-90 % occupied), the rows back to back, hedges,
+    walls or fences at the edges, islands with poles, shrubs and signs, oncoming cars and
+    pedestrians; the probe drives a serpentine through every aisle at 5-10 mph, ~2,000
+    stalls in ~20 minutes, its radars reporting 30-60 objects a cycle each (DENSE_RADAR)."""
+    rng = np.random.default_rng([opt.seed, 6])
+    lat0, lon0 = 42.24170, -83.74400  # Briarwood Mall's lot
+    proj = UtmProjection.for_point(lat0, lon0)
+    x0, y0 = proj.forward(lat0, lon0)
+    F = Frame(float(x0), float(y0), math.radians(4.0))
+    target = opt.stalls or DENSE_STALLS
+    # N aisles per block (odd: the last aisle of the first block runs on into the second's)
+    n_aisle = max(1, math.ceil(target / (4 * DENSE_ROW_MAX)))
+    n_aisle += 1 - n_aisle % 2
+    n = max(3, math.ceil(target / (4 * n_aisle)))
+    stall_w = float(rng.uniform(2.6, 2.75))
+    aisle_w = 7.3
+    half = aisle_w / 2
+    occ = opt.occupancy if opt.occupancy is not None else float(rng.uniform(*DENSE_OCCUPANCY))
+    t0 = opt.start_utc
+    t_span = (t0, t0 + 3600.0)
+    bg = Background.for_scene(opt.background, opt.seed, 6, street=False)
+    gaps = rng.uniform(*BACK_TO_BACK_GAP_M, max(n_aisle - 1, 0))
+    y_k = np.concatenate([[0.0], np.cumsum(2 * (half + 5.5) + gaps)])
+    row_len = n * stall_w
+    xa = [0.0, row_len + 4 * DENSE_END_ZONE_M]  # each block's rows start here
+    x_w, x_m = -DENSE_END_ZONE_M, row_len + DENSE_END_ZONE_M  # cross aisles' centres
+    x_e = xa[1] + row_len + DENSE_END_ZONE_M
+    L = _Layout()
+    for c in (0, 1):
+        for k in range(n_aisle):
+            # Behind an inner row stands the next aisle's row (laid by that aisle), behind an
+            # outer one what stands at a lot's edge (drawn: a hedge, wall or fence, open
+            # ground, a neighbour's unmapped row).
+            bds, laid = [], []
+            for k_next in (k - 1, k + 1):
+                if 0 <= k_next < n_aisle:
+                    gap = float(gaps[min(k, k_next)])
+                    bds.append(Backdrop("row", gap, True, occupancy=occ))
+                    laid.append(True)
+                else:
+                    bd = draw_backdrop(bg.rng, occ) if bg else Backdrop("open", 0.0)
+                    bds.append(replace(bd, mapped=False))
+                    laid.append(False)
+            F_aisle = F.compose(xa[c], float(y_k[k]), 0.0)
+            _lot_rows(
+                L, F_aisle, rng, opt, n, n, stall_w, occ, aisle_w, t_span,
+                prefix=f"{'WE'[c]}{k + 1:02d}", bg=bg, backdrops=(bds[0], bds[1]),
+                neighbours=(laid[0], laid[1]),
+            )  # fmt: skip
+            for x_sign in (-2.0, row_len + 2.0):
+                if rng.random() < DENSE_SIGN:
+                    L.reflector(F_aisle, KIND_SIGN, x_sign, -(half + 0.4), rng)
+    # The lot's outer edges beyond the outer cross aisles: a curb, a hedge, wall or fence.
+    y_lo, y_hi = -(half + 5.5 + 4.0), float(y_k[-1]) + half + 5.5 + 4.0
+    for x_edge, heading in ((x_w - half, -np.pi / 2), (x_e + half, np.pi / 2)):
+        start = y_hi if heading < 0 else y_lo
+        F_edge = F.compose(x_edge, start, heading)
+        L.curb(F_edge, 0.0, 0.0, y_hi - y_lo, 0.0)
+        if bg:
+            kind = (KIND_HEDGE, KIND_FENCE, KIND_WALL)[int(bg.rng.integers(0, 3))]
+            gap = float(bg.rng.uniform(*PERIMETER_GAP_M))
+            lay_perimeter(L, F_edge, bg.rng, 0.0, y_hi - y_lo, -gap, kind)
+    # The route: in at the first aisle, a serpentine north through the first block, the
+    # last aisle on into the second block, a serpentine south through it, out.
+    R, lane = DENSE_TURN_R_M, DENSE_LANE_M
+    v_turn, v_cross = 2.4, 3.0
+    sx, sy = F.xy(x_w - 20.0, -lane)
+    b = PathBuilder(float(sx), float(sy), float(F.heading(0.0)), v_cross)
+    passes = []  # (aisle frame, eastbound, s where the probe passes the block's middle, speed)
+
+    def aisle(c: int, k: int, east: bool, length: float, x_from: float) -> None:
+        v = (opt.speed_mph or float(rng.uniform(5.0, 10.0))) * MPH
+        s_mid = b.length_m + abs(xa[c] + row_len / 2 - x_from)
+        passes.append((F.compose(xa[c], float(y_k[k]), 0.0), east, s_mid, v))
+        b.straight(length, v)
+
+    def turn(left: bool, dy: float) -> None:
+        sign = 1.0 if left else -1.0
+        b.arc(R, sign * 90.0, v_turn).straight(dy - 2 * R, v_cross).arc(R, sign * 90.0, v_turn)
+
+    last = n_aisle - 1
+    if n_aisle == 1:
+        aisle(0, 0, True, x_e - x_w + 40.0, x_w - 20.0)
+    else:
+        aisle(0, 0, True, x_m + lane - R - (x_w - 20.0), x_w - 20.0)
+        for k in range(1, last):
+            east = k % 2 == 0  # odd aisles westbound: a left turn at the east end
+            turn(not east, float(y_k[k] - y_k[k - 1]) + (-2 * lane if east else 2 * lane))
+            x_from = x_w + lane + R if east else x_m + lane - R
+            aisle(0, k, east, x_m - x_w - 2 * R, x_from)
+        turn(False, float(y_k[last] - y_k[last - 1]) - 2 * lane)
+        aisle(0, last, True, x_e - x_w - 2 * lane - 2 * R, x_w + lane + R)
+        for k in range(last - 1, -1, -1):
+            east = (last - k) % 2 == 0  # going south: right at the east end, left mid-lot
+            turn(east, float(y_k[k + 1] - y_k[k]) + (2 * lane if east else -2 * lane))
+            x_from = x_m - lane + R if east else x_e - lane - R
+            length = x_e - x_m - 2 * R if k > 0 else x_e + 20.0 - x_from
+            aisle(1, k, east, length, x_from)
+    traj = build_trajectory(b, t0, rng, wander_m=opt.wander_m)
+    mid = row_len / 2
+    for F_a, east, s_mid, _v in passes:
+        # A car coming the other way, timed to meet the probe mid-block; someone walking.
+        sgn = 1.0 if east else -1.0
+        t_mid = _time_of(traj, s_mid)
+        if rng.random() < DENSE_ONCOMING:
+            v = float(rng.uniform(2.5, 4.0))
+            xs, ys = F_a.xy(mid + sgn * 45.0, sgn * 1.9)
+            path = straight_path(float(xs), float(ys), float(F_a.heading(np.pi * east)), 90.0)
+            t_a = t_mid - 45.0 / v
+            t_k, s_k = np.array([t_a, t_a + 90.0 / v]), np.array([0.0, 90.0])
+            L.movers.append(_traffic_car(path, t_k, s_k, "oncoming", rng))
+        if rng.random() < DENSE_PEDESTRIAN:
+            fwd = bool(rng.random() < 0.5)
+            t_a = t_mid - float(rng.uniform(5.0, 25.0))
+            y_walk = float(rng.choice([-1, 1])) * (half - 0.9)
+            L.movers.append(
+                _pedestrian(F_a, mid - 30.0 if fwd else mid + 30.0, y_walk, fwd, 60.0, t_a, rng)
+            )
+    return Scene(
+        "dense",
+        _doc(build_dense),
+        proj,
+        L.stalls,
+        StaticObjects.from_rows(L.rows),
+        L.movers,
+        L.curbs_array(),
+        traj,
+        probe_vehicle(opt.vehicle_id, own_buses=True),
+        {
+            "aisles_per_block": n_aisle,
+            "stalls_per_row": n,
+            "stall_width_m": round(stall_w, 3),
+            "occupancy": round(occ, 3),
+            "speed_mph": [round(p[3] / MPH, 2) for p in passes],
+            "duration_s": round(traj.t_end - traj.t_start, 1),
+            **({"background": bg.summary()} if bg else {}),
+        },
+        habits=bg.habits if bg else None,
+        radar=dict(DENSE_RADAR),
+    )
+
+
 SCENES: dict[str, Callable[[SceneOptions], Scene]] = {
     "pilot": build_pilot,
     "lot": build_lot,
     "angled": build_angled,
     "street": build_street,
     "long": build_long,
+    "dense": build_dense,
 }
 
 

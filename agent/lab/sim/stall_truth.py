@@ -91,8 +91,25 @@ def has_room(free: np.ndarray, kind: str) -> bool:
     return bool((win == 0).any())
 
 
-def footprint_shares(objects: StaticObjects, stalls: list[Stall], i: int) -> np.ndarray:
-    """The share of vehicle ``i``'s footprint inside each stall (sampled on the raster)."""
+def stall_circles(stalls: list[Stall]) -> tuple[np.ndarray, np.ndarray]:
+    """Each stall's centre (the mean of its corners) and the radius of its corners about it."""
+    if not stalls:
+        return np.zeros((0, 2)), np.zeros(0)
+    ctr = np.array([st.polygon_m.mean(0) for st in stalls])
+    r = np.array(
+        [np.max(np.hypot(*(st.polygon_m - c).T)) for st, c in zip(stalls, ctr, strict=True)]
+    )
+    return ctr, r
+
+
+def footprint_shares(
+    objects: StaticObjects,
+    stalls: list[Stall],
+    i: int,
+    circles: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """The share of vehicle ``i``'s footprint inside each stall (sampled on the raster).
+    ``circles``: stall_circles(stalls), made once for many vehicles."""
     o = objects
     n_l = max(2, int(np.ceil(o.length_m[i] / CELL_M)))
     n_w = max(2, int(np.ceil(o.width_m[i] / CELL_M)))
@@ -104,12 +121,11 @@ def footprint_shares(objects: StaticObjects, stalls: list[Stall], i: int) -> np.
     py = (o.cy_m[i] + s * U + c * V).ravel()
     out = np.zeros(len(stalls))
     r_obj = 0.5 * np.hypot(o.length_m[i], o.width_m[i])
-    for k, st in enumerate(stalls):
-        ctr = st.polygon_m.mean(0)
-        r_st = np.max(np.hypot(*(st.polygon_m - ctr).T))
-        if np.hypot(ctr[0] - o.cx_m[i], ctr[1] - o.cy_m[i]) > r_st + r_obj:
-            continue
-        out[k] = float(np.mean(_inside_convex(px, py, st.polygon_m)))
+    ctr, r_st = circles if circles is not None else stall_circles(stalls)
+    # only the stalls whose circle meets the vehicle's (a footprint's samples lie inside it)
+    d = np.hypot(ctr[:, 0] - o.cx_m[i], ctr[:, 1] - o.cy_m[i]) if len(stalls) else np.zeros(0)
+    for k in np.flatnonzero(d <= r_st + r_obj + 1e-6).tolist():
+        out[k] = float(np.mean(_inside_convex(px, py, stalls[k].polygon_m)))
     return out
 
 
@@ -134,8 +150,9 @@ def settle_truth(stalls: list[Stall], objects: StaticObjects) -> list[int]:
         return []
     holder = np.full(len(o), -1, np.int64)
     touches: dict[int, list[int]] = {k: [] for k in range(len(stalls))}
+    circles = stall_circles(stalls)
     for i in veh.tolist():
-        share = footprint_shares(o, stalls, i)
+        share = footprint_shares(o, stalls, i, circles)
         # Its largest part: in the best stall, or outside every stall (an unmapped row).
         if share.max() > 0 and share.max() >= 1.0 - share.sum():
             holder[i] = int(np.argmax(share))

@@ -70,10 +70,11 @@ def simulate(
     probe's six (agent.lab.sim.probe), written to the trip's vehicle.toml as well. ``vehicle``:
     another car altogether (a vehicle file's): its sensors, antenna and radar profile; the
     radar frames are then encoded in its profile's format (agent.lab.sim.encoders)."""
-    radar = radar or RadarParams()
     bus = bus or BusParams()
     gps = gps or GpsParams()
     scene = build_scene(scene_name, opt)
+    # the scene's own radar setting (the dense scene's), unless the caller gives one
+    radar = radar or RadarParams(**scene.radar)
     if vehicle is not None:
         scene.vehicle = vehicle
     if sensors is not None:
@@ -86,9 +87,12 @@ def simulate(
     te = np.arange(traj.t_start, traj.t_end, 0.01)
     _, _, _, v, w = traj.at(te)
     if scene.vehicle.radar.name == CONTI:
+        sensors_ = scene.vehicle.sensors
+        named = all(sm.channel for sm in sensors_)
         frames = build_frames(
             cycles, reports, te, v, w, traj.t_start, traj.t_end, host_offset,
             _rng(opt.seed, "bus"), bus, dbc_path=scene.vehicle.radar.dbc,
+            channel_of={sm.id: sm.channel for sm in sensors_} if named else None,
         )  # fmt: skip
     else:
         setup = load_radars(scene.vehicle.radar, scene.vehicle.sensors)
@@ -131,6 +135,7 @@ def simulate(
             "moving_objects": len(scene.movers),
             "radar_cycles": int(cycles.t_meas.size),
             "radar_objects": len(reports),
+            "objects_per_cycle": _per_cycle(cycles.n_objects),
             "can_frames": len(frames),
             "gps_epochs": int(g.t_utc.size),
             "nmea_lines": len(g.lines),
@@ -138,6 +143,20 @@ def simulate(
         },
     }
     return SimResult(scene, cycles, reports, frames, g, passed, host_offset, meta)
+
+
+def _per_cycle(n: np.ndarray) -> dict:
+    """Objects a sensor reported per cycle: mean and percentiles over the cycles."""
+    if n.size == 0:
+        return {"mean": 0.0, "p5": 0, "p50": 0, "p95": 0, "max": 0}
+    p5, p50, p95 = np.percentile(n, [5, 50, 95])
+    return {
+        "mean": round(float(n.mean()), 2),
+        "p5": float(p5),
+        "p50": float(p50),
+        "p95": float(p95),
+        "max": int(n.max()),
+    }
 
 
 def simulate_to_dir(
