@@ -245,9 +245,9 @@ def test_stage_table_times_every_stage_beside_the_baseline(tmp_path, capsys):
     # the dense trip says what it holds: all its mapped stalls passed, the map padded to
     # 20,000, tens of objects a sensor cycle (--quick: its one aisle)
     dense = next(ln for ln in lines if ln.strip().startswith("the dense trip:"))
-    m = re.search(r"([\d,]+) stalls passed of ([\d,]+) in the map.* median (\d+)", dense)
+    m = re.search(r"([\d,]+) stalls passed of ([\d,]+) in the map.* mean ([\d.]+)", dense)
     assert m and int(m[1].replace(",", "")) >= 40 and m[2] == "20,000", dense
-    assert int(m[3]) >= 20, dense
+    assert float(m[3]) >= 20, dense
 
 
 def test_timed_replay_gives_the_same_messages_and_times_every_stage(small_trip):
