@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.car.detect import raykernels
 from agent.car.detect.stallframe import StallFrames
 from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 
@@ -99,6 +100,10 @@ SIDE_ON = StallBands(
 # this: a neighbour's flank stands a few decimetres past the line.
 INNER_EDGE_M = 0.1
 
+# The rays' classes of half length (m) for the search of the stalls they can touch: each
+# class is searched as far as its longest ray reaches, doubling as the rays lengthen.
+_RAY_CLASS_HALF_M = np.array([1.0, 2.0, 4.0, 8.0, 16.0, 32.0])
+
 # Where the exposure of a stall's face is sampled: a little inside its front line, where a
 # parked car's bumper or flank stands.
 FACE_SAMPLE_DEPTH_M = 0.5
@@ -151,10 +156,13 @@ def ray_counts(
     points: np.ndarray,
     weights: np.ndarray | None = None,
     noise_sd_m: float = 0.0,
+    compiled: bool = True,
 ) -> RayCounts:
     """Hits, passes and spread per stall of ``stalls`` (agent.car.detect.stallframe);
     ``origins`` and ``points``: each ray's sensor position and return (m, 2);
-    ``noise_sd_m``: the returns' position noise (taken out of the spread)."""
+    ``noise_sd_m``: the returns' position noise (taken out of the spread). ``compiled``
+    False: the numpy twins of the compiled kernels (agent.car.detect.raykernels), the
+    same answer."""
     n = len(stalls.mid)
     hits = np.zeros(n)
     passes = np.zeros(n)
@@ -163,7 +171,26 @@ def ray_counts(
         return RayCounts(hits, passes, np.zeros(n))
     w = np.ones(m) if weights is None else np.asarray(weights, float)
     bu, bv0, bv1, fu, fv0, fv1, ib = _bands(stalls)
-    i, k = _pairs_near(stalls, origins, points)
+    i, k = _pairs_near(stalls, origins, points, compiled)
+    # The inside of the stall (for the spread): across, short of its sides; along, from the
+    # face zone's start to short of its back.
+    in_u = 0.5 * stalls.width_m - INNER_EDGE_M
+    in_v1 = stalls.depth_m - ib
+    per_pair = _pair_evidence_c if raykernels.LIB is not None and compiled else _pair_evidence
+    hits, passes, k_in, u_in, v_in = per_pair(
+        stalls, origins, points, w, i, k, (bu, bv0, bv1, fu, fv0, fv1, in_u, in_v1)
+    )
+    spread = _spread(k_in, u_in, v_in, n, noise_sd_m, compiled)
+    return RayCounts(hits, passes, spread)
+
+
+def _pair_evidence(stalls: StallFrames, origins, points, w, i, k, bands) -> tuple:
+    """Per (ray i, stall k) pair: (hits, passes) per stall, and the stall and (u, v) of
+    each ray that ended inside its stall. The compiled kernel's numpy twin."""
+    n = len(stalls.mid)
+    hits = np.zeros(n)
+    passes = np.zeros(n)
+    bu, bv0, bv1, fu, fv0, fv1, in_u, in_v1 = (b[k] for b in bands)
     # both ends of each ray in the stall's frame: u across a car's axis, v along it
     across = stalls.across
     dp = points[i] - stalls.mid[k]
@@ -172,7 +199,6 @@ def ray_counts(
     v_p = np.einsum("ij,ij->i", dp, stalls.inward[k])
     u_o = np.einsum("ij,ij->i", do, across[k])
     v_o = np.einsum("ij,ij->i", do, stalls.inward[k])
-    bu, bv0, bv1, fu, fv0, fv1, ib = bu[k], bv0[k], bv1[k], fu[k], fv0[k], fv1[k], ib[k]
     hit = (np.abs(u_p) <= fu) & (v_p >= fv0) & (v_p <= fv1)
     # Liang-Barsky: the part [t0, t1] of the ray o + t (p - o), 0 <= t <= 1, inside the
     # pass band; the ray passed through it when that part is not empty and ends before
@@ -196,55 +222,136 @@ def ray_counts(
     # The returns a car in the stall would give - its face, its flank - lie inside the
     # stall short of its back (where the next row's cars stand): their spread along the
     # direction they spread most, less the position noise, as a uniform face's length.
-    inner = (
-        (np.abs(u_p) <= 0.5 * stalls.width_m[k] - INNER_EDGE_M)
-        & (v_p >= fv0)
-        & (v_p <= stalls.depth_m[k] - ib)
+    inner = (np.abs(u_p) <= in_u) & (v_p >= fv0) & (v_p <= in_v1)
+    return hits, passes, k[inner], u_p[inner], v_p[inner]
+
+
+def _pair_evidence_c(stalls: StallFrames, origins, points, w, i, k, bands) -> tuple:
+    """_pair_evidence by the compiled kernel (agent/car/detect/_rays.c)."""
+    n = len(stalls.mid)
+    hits = np.zeros(n)
+    passes = np.zeros(n)
+    npairs = i.size
+    k_in = np.empty(npairs, np.int64)
+    u_in = np.empty(npairs)
+    v_in = np.empty(npairs)
+    f64 = [np.ascontiguousarray(a, np.float64) for a in (origins, points, w, stalls.mid)]
+    f64 += [np.ascontiguousarray(a, np.float64) for a in (stalls.inward, *bands)]
+    ik = [np.ascontiguousarray(a, np.int64) for a in (i, k)]
+    got = raykernels.LIB.parkagent_ray_pairs(
+        npairs,
+        *(a.ctypes.data for a in ik),
+        *(a.ctypes.data for a in f64),
+        hits.ctypes.data,
+        passes.ctypes.data,
+        k_in.ctypes.data,
+        u_in.ctypes.data,
+        v_in.ctypes.data,
     )
-    spread = _spread(k[inner], u_p[inner], v_p[inner], n, noise_sd_m)
-    return RayCounts(hits, passes, spread)
+    return hits, passes, k_in[:got], u_in[:got], v_in[:got]
 
 
-def _pairs_near(stalls: StallFrames, origins, points) -> tuple[np.ndarray, np.ndarray]:
+def _pairs_near(
+    stalls: StallFrames, origins, points, compiled: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """(ray, stall) pairs whose ray's midpoint lies within half its length plus the
-    stall's half diagonal of the stall's centre: every pair that can touch."""
+    stall's half diagonal of the stall's centre: every pair that can touch (in no
+    particular order). The numpy way searches the rays in classes of length (one long ray
+    would otherwise widen every short ray's search); each pair's distance is the trees'
+    own, so the pairs are the same."""
     centre = stalls.mid + stalls.inward * (0.5 * stalls.depth_m)[:, None]
     half_diag = 0.5 * np.hypot(stalls.width_m, stalls.depth_m)
     mid_r = 0.5 * (origins + points)
     half_len = 0.5 * np.hypot(*(points - origins).T)
-    radius = float(half_len.max() + half_diag.max())
-    pairs = cKDTree(mid_r).sparse_distance_matrix(cKDTree(centre), radius, output_type="ndarray")
-    if pairs.size == 0:
+    if raykernels.LIB is not None and compiled:
+        return _pairs_near_c(mid_r, half_len, centre, half_diag)
+    cls = np.searchsorted(_RAY_CLASS_HALF_M, half_len)
+    tree = cKDTree(centre)
+    out_i, out_k = [], []
+    for c in np.unique(cls):
+        rays = np.flatnonzero(cls == c)
+        radius = float(half_len[rays].max() + half_diag.max())
+        pairs = cKDTree(mid_r[rays]).sparse_distance_matrix(tree, radius, output_type="ndarray")
+        if pairs.size == 0:
+            continue
+        i, k = rays[pairs["i"].astype(np.int64)], pairs["j"].astype(np.int64)
+        near = pairs["v"] <= half_len[i] + half_diag[k]
+        out_i.append(i[near])
+        out_k.append(k[near])
+    if not out_i:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    i, k = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-    near = pairs["v"] <= half_len[i] + half_diag[k]
-    return i[near], k[near]
+    return np.concatenate(out_i), np.concatenate(out_k)
 
 
-def _spread(k, u, v, n: int, noise_sd_m: float) -> np.ndarray:
+def _pairs_near_c(mid_r, half_len, centre, half_diag) -> tuple[np.ndarray, np.ndarray]:
+    """_pairs_near by the compiled kernel (agent/car/detect/_rays.c)."""
+    mid_r, half_len, centre, half_diag = (
+        np.ascontiguousarray(a, np.float64) for a in (mid_r, half_len, centre, half_diag)
+    )
+    reach = float(half_len.max() + half_diag.max())
+    cap = 8 * half_len.size
+    while True:
+        out_i, out_k = np.empty(cap, np.int64), np.empty(cap, np.int64)
+        got = raykernels.LIB.parkagent_pairs_near(
+            half_len.size,
+            mid_r.ctypes.data,
+            half_len.ctypes.data,
+            half_diag.size,
+            centre.ctypes.data,
+            half_diag.ctypes.data,
+            reach,
+            cap,
+            out_i.ctypes.data,
+            out_k.ctypes.data,
+        )
+        if got < 0:
+            raise MemoryError("parkagent_pairs_near")
+        if got <= cap:
+            return out_i[:got], out_k[:got]
+        cap = got
+
+
+def _spread(k, u, v, n: int, noise_sd_m: float, compiled: bool = True) -> np.ndarray:
     """Per group k: the spread of its (u, v) along u or v, whichever is wider, as the length
     of a uniform face: the 10-90 percentile spread as a standard deviation (so that a few
     stray returns do not widen it, as in agent.car.detect.clustering), the noise taken out,
     times sqrt(12). Groups of fewer than three returns have none."""
     counts = np.bincount(k, minlength=n)
     best = np.zeros(n)
+    cum = np.concatenate([[0], np.cumsum(counts)])
+    start = cum[:-1]
+    top = np.maximum(counts - 1, 0)
     for val in (u, v):
-        order = np.lexsort((val, k))
-        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        top = np.maximum(counts - 1, 0)
+        ordered = _grouped_sorted(k, val, n, cum, compiled)
         lo = (
-            val[order][np.minimum(start + (0.1 * top).astype(int), max(k.size - 1, 0))]
+            ordered[np.minimum(start + (0.1 * top).astype(int), max(k.size - 1, 0))]
             if k.size
             else 0
         )
         hi = (
-            val[order][np.minimum(start + (0.9 * top).astype(int), max(k.size - 1, 0))]
+            ordered[np.minimum(start + (0.9 * top).astype(int), max(k.size - 1, 0))]
             if k.size
             else 0
         )
         best = np.maximum(best, (np.asarray(hi) - np.asarray(lo)) / 2.563)
     own = np.sqrt(np.maximum(best**2 - noise_sd_m**2, 0.0))
     return np.where(counts >= 3, own * np.sqrt(12.0), 0.0)
+
+
+def _grouped_sorted(k: np.ndarray, val: np.ndarray, n: int, cum: np.ndarray, compiled: bool):
+    """``val`` ordered by group ``k`` (0 <= k < n), then by value: val[lexsort((val, k))].
+    ``cum``: the groups' cumulative counts, from 0."""
+    if raykernels.LIB is None or not compiled or k.size == 0:
+        return val[np.lexsort((val, k))]
+    out = np.empty(k.size)
+    kk = np.ascontiguousarray(k, np.int64)
+    vv = np.ascontiguousarray(val, np.float64)
+    cc = np.ascontiguousarray(cum, np.int64)
+    if raykernels.LIB.parkagent_group_sort(
+        k.size, kk.ctypes.data, vv.ctypes.data, n, cc.ctypes.data, out.ctypes.data
+    ):
+        raise MemoryError("parkagent_group_sort")
+    return out
 
 
 def _bands(stalls: StallFrames) -> tuple[np.ndarray, ...]:

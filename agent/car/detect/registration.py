@@ -626,16 +626,18 @@ def coarse_lateral_profile(
     s_min = float(ss[0])
     nw = max(1, int(np.ceil((float(ss[-1]) - s_min) / window_m)))
     w = np.minimum(((ss[idx] - s_min) / window_m).astype(np.int64), nw - 1)
-    diff = np.zeros((nw, nbin + 1))
+    # the interval ends counted per (window, bin): whole numbers, so exact in any order
+    diff = np.zeros(nw * (nbin + 1))
     for weight, lo, hi in zones:
         d_lo, d_hi = ll[idx] - hi[k], ll[idx] - lo[k]
         j0 = np.ceil((d_lo + max_shift_m) / step_m - 1e-9).astype(np.int64)
         j1 = np.floor((d_hi + max_shift_m) / step_m + 1e-9).astype(np.int64)
         j0, j1 = np.clip(j0, 0, nbin), np.clip(j1, -1, nbin - 1)
         ok = j0 <= j1
-        np.add.at(diff, (w[ok], j0[ok]), weight)
-        np.add.at(diff, (w[ok], j1[ok] + 1), -weight)
-    score = np.cumsum(diff, axis=1)[:, :nbin]
+        row = w[ok] * (nbin + 1)
+        diff += weight * np.bincount(row + j0[ok], minlength=diff.size)
+        diff -= weight * np.bincount(row + j1[ok] + 1, minlength=diff.size)
+    score = np.cumsum(diff.reshape(nw, nbin + 1), axis=1)[:, :nbin]
     grid = -max_shift_m + step_m * np.arange(nbin)
     ks, kv = [], []
     for i in range(nw):
