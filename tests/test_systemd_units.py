@@ -128,6 +128,9 @@ def test_unit_settings():
     assert _one(u, s, "DynamicUser") == "yes"
     assert _one(u, s, "StateDirectory") == "parkagent"
     assert _one(u, s, "ConfigurationDirectory") == "parkagent"
+    # the DBC catalog cache: $XDG_CACHE_HOME/parkagent is the unit's CacheDirectory
+    assert _one(u, s, "CacheDirectory") == "parkagent"
+    assert "XDG_CACHE_HOME=/var/cache" in " ".join(_values(u, s, "Environment")).split()
     assert "dialout" in _one(u, s, "SupplementaryGroups").split()
     assert _one(u, s, "DevicePolicy") == "closed"
     assert "char-ttyUSB rw" in _values(u, s, "DeviceAllow")

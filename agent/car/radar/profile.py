@@ -86,6 +86,9 @@ Profile ``mando-corner``: the Hyundai/Kia (Mando) corner radars' point lists, on
       after its metadata frame is dropped (the sensors cycle at 20 Hz).
 
 Examples: the vehicle files under ``docs/vehicles/`` (tested by tests/test_vendor_radars.py).
+
+The profiles read the DBC's catalog (agent.car.radar.dbc_catalog), cached by the DBC's hash
+(agent.car.radar.dbc_cache): a start whose DBC was seen before imports no cantools.
 """
 
 from __future__ import annotations
@@ -95,15 +98,21 @@ import re
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
 import numpy as np
 
 from agent.car.can_frames import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_SFF_MASK, format_key, frame_key
 from agent.car.radar.bitfields import MessageLayout
+from agent.car.radar.dbc_cache import load_catalog, load_dbc
+from agent.car.radar.dbc_catalog import DbcCatalog, DbcMessage
 from agent.model.errors import InputError
 from agent.model.vehicle import DEFAULT_PROFILE, RadarProfileConfig, SensorMount
+
+if TYPE_CHECKING:  # the type only: a start with a cached catalog never imports cantools
+    from cantools.database.can import Database
 
 CONTI = DEFAULT_PROFILE  # "conti-ars-srr"
 GENERIC = "generic"
@@ -199,11 +208,11 @@ def default_dbc_path() -> Path:
     return Path(sys.prefix) / "share" / "parkagent" / "dbc" / DBC_NAME
 
 
-def message_key(msg) -> int:
-    """A cantools message's CAN id as a FrameBatch can_id: CAN_EFF_FLAG set for an extended
+def message_key(msg: DbcMessage) -> int:
+    """A DBC message's CAN id as a FrameBatch can_id: CAN_EFF_FLAG set for an extended
     (29-bit) message, so that a 29-bit frame with an 11-bit message's number never decodes
     as that message (cantools keys its own table the same way)."""
-    return frame_key(int(msg.frame_id), bool(msg.is_extended_frame))
+    return frame_key(int(msg.frame_id), bool(msg.extended))
 
 
 def shifted_key(key: int, shift: int) -> int | None:
@@ -216,17 +225,6 @@ def shifted_key(key: int, shift: int) -> int | None:
     return ident | CAN_EFF_FLAG if ext else ident
 
 
-def load_dbc(path: str | Path) -> cantools.database.can.Database:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    try:
-        db = cantools.database.load_file(str(path), database_format="dbc", strict=False)
-    except Exception as e:  # cantools raises many kinds (ParseError, Error, UnicodeError...)
-        raise InputError(path, f"not a readable DBC file: {e}") from None
-    return db
-
-
 @dataclass
 class RadarProfile:
     """What the decoder needs to know about the radars of one CAN bus. Build with
@@ -235,7 +233,7 @@ class RadarProfile:
     name: str
     kind: str  # CONTI, GENERIC or POINTS
     sensor_ids: tuple[int, ...]
-    db: cantools.database.can.Database
+    dbc: DbcCatalog  # what the decoder reads of the DBC (cached: agent.car.radar.dbc_cache)
     dbc_path: Path
     cycle_timeout_s: float = 0.5
     channel: str | None = None  # the bus it reads (None: every frame, whatever its channel)
@@ -267,8 +265,14 @@ class RadarProfile:
 
     def known_ids(self) -> set[int]:
         """Ids the DBC knows (the decoder ignores these quietly when it does not use them)."""
-        ids = {message_key(m) for m in self.db.messages}
+        ids = {message_key(m) for m in self.dbc.messages}
         return ids | set(self.can_ids())
+
+    @cached_property
+    def db(self) -> Database:
+        """The DBC as cantools parses it, for what needs more than the catalog (the lab's
+        encoders, the bench's baseline, tests); parsed at the first use."""
+        return load_dbc(self.dbc_path)
 
     @property
     def needs_fd(self) -> bool:
@@ -516,18 +520,18 @@ class _Ctx:
 
     source: str | None
     channel: str | None = None
-    dbs: dict = field(default_factory=dict)  # DBCs loaded (by path) and their layouts
+    dbs: dict = field(default_factory=dict)  # DBC catalogs loaded (by path) and layouts
 
-    def load_dbc(self, path: Path) -> cantools.database.can.Database:
+    def load_dbc(self, path: Path) -> DbcCatalog:
         if path not in self.dbs:
-            self.dbs[path] = load_dbc(path)
+            self.dbs[path] = load_catalog(path)
         return self.dbs[path]
 
-    def layout(self, msg) -> MessageLayout:
+    def layout(self, msg: DbcMessage) -> MessageLayout:
         """The message's layout, made once for all the buses that share the DBC."""
         key = (id(msg), msg.name)
         if key not in self.dbs:
-            self.dbs[key] = MessageLayout.from_message(msg)
+            self.dbs[key] = msg.layout()
         return self.dbs[key]
 
     def bad(self, message: str) -> InputError:
@@ -617,7 +621,7 @@ def load_radars(cfg: RadarProfileConfig, sensors: Sequence[SensorMount]) -> Rada
                     raise ctx.bad(
                         f"sensor_of_message: {name} = {v!r}: sensor {x} is not in [[radar.sensors]]"
                     )
-    dbs: dict[Path, cantools.database.can.Database] = {}  # the buses share their DBC
+    dbs: dict[Path, DbcCatalog] = {}  # the buses share their DBC
     buses = tuple(
         load_profile(cfg, ids, channel=ch, _dbs=dbs)
         for ch, ids in sorted(by_channel.items(), key=_ch_key)
@@ -662,28 +666,28 @@ def load_profile(
     return prof
 
 
-def _find_message(db, names: dict[str, int], name: str, sensor: int, base_id: int):
+def _find_message(db: DbcCatalog, name: str, sensor: int, base_id: int):
     """Message `<name>_S<s>`, else `<name>` (sensor 0's, shifted by 0x10 * s), else by id
     (the 11-bit one: the protocol's ids are 11-bit). The id is a FrameBatch id; the last
     item says whether it was shifted."""
+    names = db.by_name
     per_sensor = f"{name}_S{sensor}"
     if per_sensor in names:
-        m = db.get_message_by_name(per_sensor)
+        m = names[per_sensor]
         return message_key(m), m, False
     if name in names:
-        m = db.get_message_by_name(name)
+        m = names[name]
         key = shifted_key(message_key(m), 0x10 * sensor)
         return None if key is None else (key, m, sensor != 0)
-    try:
-        m = db.get_message_by_frame_id(base_id + 0x10 * sensor)
-    except KeyError:
+    m = db.by_frame_id(base_id + 0x10 * sensor)
+    if m is None:
         return None
     return message_key(m), m, False
 
 
-def _canonical_layout(msg, wanted: tuple[str, ...]) -> MessageLayout:
+def _canonical_layout(msg: DbcMessage, wanted: tuple[str, ...]) -> MessageLayout:
     """The message's layout keyed by our signal names (accepting Conti's `Obj_` prefix)."""
-    full = MessageLayout.from_message(msg)
+    full = msg.layout()
     fields = {}
     for s in wanted:
         for candidate in (s, f"Obj_{s}"):
@@ -693,7 +697,7 @@ def _canonical_layout(msg, wanted: tuple[str, ...]) -> MessageLayout:
     return MessageLayout(full.name, full.frame_id, full.length, fields, full.extended)
 
 
-def _db_keys(db) -> dict[int, str]:
+def _db_keys(db: DbcCatalog) -> dict[int, str]:
     return {message_key(m): m.name for m in db.messages}
 
 
@@ -710,7 +714,6 @@ def _load_conti(
     ctx: _Ctx, dbc_path: Path, sensor_ids: tuple[int, ...], options: dict
 ) -> RadarProfile:
     db = ctx.load_dbc(dbc_path)
-    names = {m.name: int(m.frame_id) for m in db.messages}
     dbc_keys = _db_keys(db)
     if any(s > 7 for s in sensor_ids):
         raise ctx.bad(f"profile '{CONTI}' has sensor ids 0..7, not {max(sensor_ids)}")
@@ -718,7 +721,7 @@ def _load_conti(
     for s in range(8):
         per: dict[int, tuple[int, MessageLayout]] = {}
         for kind, (name, base_id, wanted) in CONTI_MESSAGES.items():
-            found = _find_message(db, names, name, s, base_id)
+            found = _find_message(db, name, s, base_id)
             if found is None:
                 continue
             cid, msg, shifted = found
@@ -744,7 +747,7 @@ def _load_conti(
         name=CONTI,
         kind=CONTI,
         sensor_ids=sensor_ids,
-        db=db,
+        dbc=db,
         dbc_path=dbc_path,
         cycle_timeout_s=_positive(ctx, options, "cycle_timeout_s", 0.5),
         conti={s: conti[s] for s in sensor_ids},
@@ -773,7 +776,7 @@ def _int_list(ctx: _Ctx, options: dict, key: str) -> tuple[int, ...] | None:
     return tuple(v)
 
 
-def _messages(ctx: _Ctx, db, dbc_path: Path, options: dict, key: str, required: bool):
+def _messages(ctx: _Ctx, db: DbcCatalog, dbc_path: Path, options: dict, key: str, required: bool):
     """The messages an option names: a list of names, or a regex (sorted by CAN id)."""
     spec = options.get(key)
     by_name = {m.name: m for m in db.messages}
@@ -961,7 +964,7 @@ def _load_generic(
         name=GENERIC,
         kind=GENERIC,
         sensor_ids=sensor_ids,
-        db=db,
+        dbc=db,
         dbc_path=dbc_path,
         objects=tuple(objects),
         generic=sig,
@@ -1016,9 +1019,7 @@ def _load_points(
         raise ctx.bad(f"sensor {silent[0]} sends no points message: name it in sensor_of_message")
     out = []
     for s, (pm, meta, crc) in chosen:
-        pl = MessageLayout.from_message(pm)
-        ml = MessageLayout.from_message(meta)
-        cl = MessageLayout.from_message(crc)
+        pl, ml, cl = pm.layout(), meta.layout(), crc.layout()
         missing = [w for w in wanted if w not in pl]
         if missing:
             raise InputError(dbc_path, f"{pm.name} lacks signal(s) {', '.join(missing[:4])}")
@@ -1037,7 +1038,7 @@ def _load_points(
         name=POINTS,
         kind=POINTS,
         sensor_ids=sensor_ids,
-        db=db,
+        dbc=db,
         dbc_path=dbc_path,
         cycle_timeout_s=_positive(ctx, options, "cycle_timeout_s", POINTS_TIMEOUT_S),
         points=tuple(sorted(out, key=lambda g: g.sensor)),

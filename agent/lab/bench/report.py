@@ -297,6 +297,7 @@ def section_replay(
             f"{st['first_frame_s']:.2f} s + the first fit's loads {st['first_fit_s']:.2f} s = "
             f"{st['startup_s']:.2f} s; a process importing numpy {st['numpy_s']:.2f} s "
             f"(x{st['startup_s'] / st['numpy_s']:.1f})"
+            + (f"; it imported {', '.join(st['heavy'])}" if st["heavy"] else "")
         )
         rep.target(
             f"replay start-up < {startup.TARGET_S:g} s, {pilot.label}",

@@ -5,7 +5,9 @@ frame read (the interpreter, the imports of ``parkagent replay``, the vehicle, D
 loaded) plus the loads at the first SVM fit (``margins.preload``: what the first gap's fit
 would load). The child stops there. Beside it, in the same run: a child that only imports
 numpy, timed the same way (start to exit). The best of a few runs of each: start-up
-varies with what else the machine runs, and the least is the machine's own figure.
+varies with what else the machine runs, and the least is the machine's own figure. The
+children use the user's DBC catalog cache (agent.car.radar.dbc_cache): the first run of a
+fresh cache parses the DBC and stores its catalog, the others read it without cantools.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from agent.lab.bench.proc import run_task
 
 TARGET_S = 1.0  # issue 14: a replay of a shipped trip spends under 1 s starting up
 # what a replay no longer imports (reported, so that a regression shows in the row)
-HEAVY = ("sklearn", "scipy.special", "scipy.spatial", "scipy.stats")
+HEAVY = ("sklearn", "scipy.special", "scipy.spatial", "scipy.stats", "cantools")
 
 
 class _Stop(Exception):
@@ -62,11 +64,7 @@ def child(args: dict, emit) -> None:
             "first_frame_s": marks["frame"],
             "first_fit_s": marks["fit"],
             "startup_s": marks["frame"] + marks["fit"],
-            "heavy": sorted(
-                m
-                for m in ("sklearn", "scipy.special", "scipy.spatial", "scipy.stats")
-                if m in sys.modules
-            ),
+            "heavy": sorted(m for m in HEAVY if m in sys.modules),
         }
     )
 

@@ -30,9 +30,10 @@ from agent.car.interfaces.gpsd import decode_reports, tpv_to_fixes
 from agent.car.io.canlog import read_can_log
 from agent.car.io.nmealog import read_nmea_log
 from agent.car.pipeline import Pipeline
+from agent.car.radar.dbc_cache import load_catalog
 from agent.car.radar.decoder import RadarDecoder
 from agent.car.radar.detections import Detections
-from agent.car.radar.profile import default_dbc_path, load_dbc, load_profile, load_radars
+from agent.car.radar.profile import default_dbc_path, load_profile, load_radars
 from agent.car.segmenter import Segmenter
 from agent.car.sinks.ownmap import OwnMapSink
 from agent.car.sinks.spool import last_spooled_seq, read_spool
@@ -295,18 +296,18 @@ def check_gpsd(lines: list[bytes]) -> None:
 def check_vehicle(text: bytes) -> None:
     from unittest import mock
 
-    _shipped_dbc(None)  # parsed before the patch below
+    _shipped_dbc(None)  # loaded before the patch below
     v = parse_vehicle(text.decode("utf-8", "replace"), "vehicle.toml")
     # The profile's options come from the vehicle file; its DBC path would read any file:
-    # the shipped DBC stands in, parsed once (cantools takes 0.2 s a DBC).
+    # the shipped DBC's catalog stands in, loaded once.
     cfg = RadarProfileConfig(v.radar.name, None, v.radar.options)
-    with mock.patch("agent.car.radar.profile.load_dbc", _shipped_dbc):
+    with mock.patch("agent.car.radar.profile.load_catalog", _shipped_dbc):
         load_profile(cfg, [s.id for s in v.sensors])
 
 
 def _shipped_dbc(path):
     if "dbc" not in _CAR:
-        _CAR["dbc"] = load_dbc(default_dbc_path())  # this module's name: never the patch
+        _CAR["dbc"] = load_catalog(default_dbc_path())  # this module's name: never the patch
     return _CAR["dbc"]
 
 
