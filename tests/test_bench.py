@@ -40,7 +40,8 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
     out = capsys.readouterr().out
     summary = out[out.index("Summary (") :].splitlines()[1:]
     verdicts = [ln.split()[0] for ln in summary if ln.strip()]
-    assert verdicts and set(verdicts) <= {"PASS", "FAIL"}, summary
+    # n/a: a target this machine cannot judge (--jobs 2 where one CPU may be used)
+    assert verdicts and set(verdicts) <= {"PASS", "FAIL", "n/a"}, summary
     # the exit status says what the verdicts say: 0 all passed, 1 one failed (2 would be a
     # measurement that could not be made)
     assert code == (1 if "FAIL" in verdicts else 0), out
@@ -52,6 +53,7 @@ def test_quick_bench_prints_every_section(tmp_path, capsys):
         "(e) The",
         "(f) Other radars",
         "(g) Where a replay",
+        "(h) Many trips",
     )
     for head in heads:
         assert head in out

@@ -27,6 +27,20 @@ def segment_heading_deg(segment: Segment, projection: UtmProjection) -> float:
     return round(float(grid_azimuth + projection.convergence_deg(lat, lon)) % 360.0, 1)
 
 
+def segment_id(vehicle_id: str, seq: int) -> str:
+    """A message's segment id: the vehicle and the seq, unique per vehicle."""
+    return f"{vehicle_id}-{seq:06d}"
+
+
+def renumber(msg: dict, seq: int) -> dict:
+    """The message (changed in place and returned) as build_message would have made it with
+    ``seq``: a replay in worker processes numbers each trip from 1 and the parent gives the
+    messages their run's seq in trip order (agent.car.replay_pool)."""
+    msg["seq"] = int(seq)
+    msg["segment"]["id"] = segment_id(msg["vehicle_id"], seq)
+    return msg
+
+
 def build_message(
     vehicle_id: str, seq: int, segment: Segment, result, projection: UtmProjection
 ) -> dict:
@@ -36,7 +50,7 @@ def build_message(
         "vehicle_id": vehicle_id,
         "seq": int(seq),
         "segment": {
-            "id": f"{vehicle_id}-{seq:06d}",
+            "id": segment_id(vehicle_id, seq),
             "t_start": round(segment.t_start, 3),
             "t_end": round(segment.t_end, 3),
             "points": len(segment.points),

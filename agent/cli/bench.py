@@ -20,7 +20,9 @@ def add_parser(sub) -> None:
             "10- and a 60-minute trip; (d) the live pipeline's latency from a segment's close "
             "to its message; (e) the fusion service's /free query on a 20,000-stall map over HTTP; "
             "(f) one trip in each radar format (the Continental object list, "
-            "Toyota, Delphi ESR, Mando CAN FD) replayed side by side. "
+            "Toyota, Delphi ESR, Mando CAN FD) replayed side by side; (g) where a replay's time "
+            "goes, stage by stage; (h) many trips replayed with --jobs 1 and --jobs 2, the "
+            "speed-up (not measurable, and said so, where this process may use one CPU). "
             "Prints PASS/FAIL per target; exit status 0 when all pass, 1 when "
             "one fails, 2 when a measurement could not be made. Simulated trips are kept in the "
             "work directory for the next run."
@@ -45,7 +47,16 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--only",
         action="append",
-        choices=("clustering", "replay", "memory", "latency", "mapquery", "radars", "stages"),
+        choices=(
+            "clustering",
+            "replay",
+            "memory",
+            "latency",
+            "mapquery",
+            "radars",
+            "stages",
+            "jobs",
+        ),
         help="run only this section (repeatable)",
     )
     p.set_defaults(func=run)

@@ -1,6 +1,8 @@
 """Progress of a replay, for the commands that replay trips (replay, evaluate, calibrate,
 plot): at a terminal a percentage updated in place; elsewhere (a log, CI) a line every
-PROGRESS_EVERY_S seconds, so that a long run is never silent."""
+PROGRESS_EVERY_S seconds, so that a long run is never silent. Trips replayed by worker
+processes (replay --jobs): a whole line per trip replayed, since several percentages
+updated in place on one line would overwrite each other."""
 
 from __future__ import annotations
 
@@ -42,5 +44,24 @@ def replay_progress(files, stream=None) -> Callable[[int], None] | None:
                 file=stream,
                 flush=True,
             )
+
+    return show
+
+
+def pool_progress(stream=None) -> Callable:
+    """A progress callback for agent.car.replay_pool.TripPool: a line per trip replayed, in
+    the order they finish, and one when none has finished for a while."""
+    stream = stream or sys.stderr
+
+    def show(status) -> None:
+        if status.finished is not None:
+            text = f"{status.finished} replayed ({status.done} of {status.total} trips)"
+        else:
+            running = ", ".join(status.running) or "-"
+            text = (
+                f"{status.done} of {status.total} trips replayed; replaying {running} "
+                f"({status.elapsed_s:.0f} s)"
+            )
+        print(f"parkagent: {text}", file=stream, flush=True)
 
     return show

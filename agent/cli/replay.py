@@ -5,11 +5,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import signal
 import sys
-import time
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from agent.model.errors import InputError
+
+if TYPE_CHECKING:  # the command's modules are imported when it runs (--help stays light)
+    from agent.car.trip import TripFiles
+    from agent.model.vehicle import VehicleConfig
 
 SHIPPED = Path(__file__).resolve().parents[2] / "replay_logs"
 
@@ -22,7 +30,8 @@ def add_parser(sub) -> None:
             "Replays each trip directory (radar.log, gps.nmea, vehicle.toml, optional "
             "map.geojson) through the pipeline and writes one occupancy message per closed "
             "segment. With no trip given, replays the shipped trips in replay_logs/. A "
-            "summary per segment goes to stdout, or to stderr when the messages go to stdout."
+            "summary per segment goes to stdout, or to stderr when the messages go to stdout. "
+            "--jobs N replays several trips at once and writes the same."
         ),
     )
     p.add_argument("trips", nargs="*", metavar="TRIP_DIR", help="trip directories")
@@ -54,6 +63,20 @@ def add_parser(sub) -> None:
         metavar="DIR",
         help="where --key keeps each vehicle's seq state (default $XDG_STATE_HOME/parkagent "
         "or ~/.local/state/parkagent)",
+    )
+    p.add_argument(
+        "--jobs",
+        "-j",
+        type=jobs_arg,
+        default=1,
+        metavar="N",
+        help="replay up to N trips at once, each in a worker process (default 1: one after "
+        "another in this process; 0 or 'auto': one per CPU this process may use). The "
+        "messages, their seq and signatures, and every file or stream written are the same "
+        "as with 1: the workers only replay, and this process numbers, signs and writes the "
+        "messages and prints the summaries in trip order, each trip once it and those "
+        "before it are done. Progress: a line on stderr per trip replayed. Ctrl-C or "
+        "SIGTERM ends the workers; an output not yet finished is left as it was",
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no per-segment summary")
     p.set_defaults(func=run)
@@ -96,27 +119,58 @@ class Signing:
         self.signers: dict = {}
         self.counters: dict = {}
 
-    def for_vehicle(self, vehicle_id: str):
+    def signer(self, vehicle_id: str):
+        """The vehicle's signer; a key file without the vehicle is an InputError."""
         from agent.model.signing import message_signer
-        from agent.model.state import SeqCounter
 
         if vehicle_id not in self.signers:
             self.signers[vehicle_id] = message_signer(self.key_file, vehicle_id)
+        return self.signers[vehicle_id]
+
+    def counter(self, vehicle_id: str):
+        """The vehicle's seq counter, opened (and its lock taken) at the first call."""
+        from agent.model.state import SeqCounter
+
+        if vehicle_id not in self.counters:
             # block=1: one durable reservation per message (a message per segment is
             # cheap to fsync), so that seq runs 1, 2, 3 across runs without gaps
             self.counters[vehicle_id] = SeqCounter(self.state_dir, vehicle_id, block=1)
-        return self.signers[vehicle_id], self.counters[vehicle_id]
+        return self.counters[vehicle_id]
 
     def close(self) -> None:
         for c in self.counters.values():
             c.close()
 
 
+@dataclass
+class Prepared:
+    """A trip ready to replay: its files, its vehicle, its signer (None: unsigned)."""
+
+    trip_dir: Path
+    files: TripFiles
+    vehicle: VehicleConfig
+    sign: Callable[[dict], dict] | None
+
+
+def jobs_arg(text: str) -> int:
+    """--jobs: a count of worker processes; 0 or 'auto' (returned as 0): one per usable CPU."""
+    if text.strip().lower() == "auto":
+        return 0
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number of processes, or 'auto'") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{n}: at least 0 (0: one per CPU)")
+    return n
+
+
 def run(args: argparse.Namespace) -> int:
-    from agent.car.replay import replay_trip
+    from agent.car.message import renumber
+    from agent.car.replay_pool import TripPool, can_fork, replay_one, usable_cpus
     from agent.car.sinks.file import FileSink
     from agent.car.trip import find_trip
-    from agent.cli.progress import replay_progress
+    from agent.cli.progress import pool_progress, replay_progress
     from agent.model.atomic import atomic_output
     from agent.model.vehicle import load_vehicle
 
@@ -132,10 +186,16 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(key_file, "no such key file")
     elif args.state_dir:
         raise InputError(None, "--state-dir keeps the seq of signed messages: give --key too")
+    jobs = args.jobs or usable_cpus()
+    parallel = jobs > 1 and len(trips) > 1
+    if parallel and not can_fork():
+        print("parkagent: no fork on this platform: one trip after another", file=sys.stderr)
+        parallel = False
     to_stdout = args.out == "-"
     report = sys.stderr if to_stdout else sys.stdout
-    seq = 1
+    next_seq = 1  # unsigned: seq counts across the run's trips
     with contextlib.ExitStack() as stack:
+        stack.enter_context(_sigterm_unwinds())
         signing = None
         if args.key:
             state_dir = Path(args.state_dir) if args.state_dir else default_state_dir()
@@ -146,57 +206,123 @@ def run(args: argparse.Namespace) -> int:
             # Written under a temporary name, renamed over FILE when every trip is done:
             # a run that fails leaves FILE as it was.
             shared_out = stack.enter_context(_open_out(Path(args.out), atomic_output))
-        for trip_dir in trips:
+
+        def prepare(trip_dir: Path) -> Prepared:
             files = find_trip(trip_dir, args.radar, args.gps, args.vehicle, args.map)
             vehicle = load_vehicle(files.vehicle)
-            sign, seq_source = None, None
-            if signing is not None:
-                sign, counter = signing.for_vehicle(vehicle.vehicle_id)
-                seq_source = counter.next
+            sign = signing.signer(vehicle.vehicle_id) if signing is not None else None
+            return Prepared(trip_dir, files, vehicle, sign)
+
+        def write_trip(prep: Prepared, replay: Callable) -> None:
+            """One trip's messages numbered, signed and written, and its summary;
+            ``replay(emit)`` hands them to ``emit`` and returns the TripRun."""
+            counter = signing.counter(prep.vehicle.vehicle_id) if signing is not None else None
             with contextlib.ExitStack() as trip_stack:
                 if to_stdout:
                     stream, path = sys.stdout.buffer, "stdout"
                 elif shared_out is not None:
                     stream, path = shared_out, args.out
                 else:
-                    out_path = Path("out") / f"{files.name}.{args.format}"
+                    out_path = Path("out") / f"{prep.files.name}.{args.format}"
                     stream = trip_stack.enter_context(_open_out(out_path, atomic_output))
                     path = str(out_path)
                 sink = FileSink(stream, args.format)
-                print(f"trip {files.name} ({trip_dir})", file=report)
 
-                def emit(msg: dict, sink=sink, sign=sign) -> None:
-                    # Signed before the sink sees it, as the daemon does.
-                    sink.write(sign(msg) if sign is not None else msg)
+                def emit(msg: dict) -> None:
+                    nonlocal next_seq
+                    # The run's seq, given here in trip order whoever replayed the trip;
+                    # signed before the sink sees it, as the daemon does.
+                    if counter is not None:
+                        renumber(msg, counter.next())
+                    else:
+                        renumber(msg, next_seq)
+                        next_seq += 1
+                    sink.write(prep.sign(msg) if prep.sign is not None else msg)
                     if not args.quiet:
                         print(summarize_message(msg), file=report, flush=True)
 
-                t0 = time.perf_counter()
-                result = replay_trip(
-                    files,
-                    emit=emit,
-                    vehicle=vehicle,
-                    seq_start=seq,
-                    seq_source=seq_source,
-                    progress=replay_progress(files),
-                )
+                result = replay(emit)
+                if result.error is not None:
+                    raise result.error
                 sink.close()
-                elapsed = time.perf_counter() - t0
-            seq += len(result.messages)
-            speed = result.duration_s / elapsed if elapsed > 0 else float("inf")
-            signed = ", signed" if sign is not None else ""
-            print(
-                f"  {len(result.messages)} messages{signed} -> {path}; {result.frames} frames, "
-                f"{result.fixes} fixes, {result.projected} of {result.detections} detections "
-                f"placed; {result.duration_s:.0f} s of driving in {elapsed:.1f} s "
-                f"({speed:.0f}x real time)",
-                file=report,
+            _print_summary(result, path, prep.sign is not None, counter, report)
+
+        def header(prep: Prepared) -> None:
+            print(f"trip {prep.files.name} ({prep.trip_dir})", file=report)
+
+        if not parallel:
+            for trip_dir in trips:
+                prep = prepare(trip_dir)
+
+                def here(emit, prep=prep):
+                    header(prep)
+                    return replay_one(
+                        prep.files, prep.vehicle, emit, progress=replay_progress(prep.files)
+                    )
+
+                write_trip(prep, here)
+            return 0
+        # Every trip prepared up front, in order, up to the first that cannot be: the pool
+        # replays those before it, which are written before its error, as one by one.
+        preps, bad = [], None
+        for trip_dir in trips:
+            try:
+                preps.append(prepare(trip_dir))
+            except InputError as e:
+                bad = e
+                break
+        if preps:
+            workers = min(jobs, len(preps))
+            print(f"parkagent: {len(preps)} trips, {workers} worker processes", file=sys.stderr)
+            pool = stack.enter_context(
+                TripPool([(p.files, p.vehicle) for p in preps], workers, progress=pool_progress())
             )
-            print(f"  skipped: {result.skips.summary()}", file=report)
-            if sign is not None and result.messages:
-                seqs = [m["seq"] for m in result.messages]
-                print(f"  seq {min(seqs)}..{max(seqs)} ({counter.path})", file=report)
+            for i, prep in enumerate(preps):
+
+                def from_pool(emit, i=i, prep=prep):
+                    result = pool.result(i)
+                    header(prep)
+                    for msg in result.messages:
+                        emit(msg)
+                    return result
+
+                write_trip(prep, from_pool)
+        if bad is not None:
+            raise bad
     return 0
+
+
+def _print_summary(result, path: str, signed: bool, counter, report) -> None:
+    speed = result.duration_s / result.elapsed_s if result.elapsed_s > 0 else float("inf")
+    print(
+        f"  {len(result.messages)} messages{', signed' if signed else ''} -> {path}; "
+        f"{result.frames} frames, {result.fixes} fixes, {result.projected} of "
+        f"{result.detections} detections placed; {result.duration_s:.0f} s of driving in "
+        f"{result.elapsed_s:.1f} s ({speed:.0f}x real time)",
+        file=report,
+    )
+    print(f"  skipped: {result.skips.summary()}", file=report)
+    if signed and result.messages:
+        seqs = [m["seq"] for m in result.messages]
+        print(f"  seq {min(seqs)}..{max(seqs)} ({counter.path})", file=report)
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    """SIGTERM raises SystemExit(143) while the run lasts, so that its ``with`` blocks unwind
+    as on Ctrl-C: the atomic outputs' temporaries removed, the worker processes ended."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers belong to the main thread (a test may run us elsewhere)
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 @contextlib.contextmanager

@@ -22,6 +22,11 @@ class InputError(Exception):
         self.message = message
         super().__init__(str(self))
 
+    def __reduce__(self):
+        # Whole across a process boundary (a trip replayed in a worker): the default would
+        # call InputError(str(self)) and lose the path and line.
+        return (type(self), (self.path, self.message, self.line))
+
     def __str__(self) -> str:
         if self.path is None and self.line is None:
             return self.message  # a usage error: no file to name

@@ -48,6 +48,7 @@ TASKS = {
     "latency": "agent.lab.bench.latency:child",
     "mapquery": "agent.lab.bench.mapquery:child",
     "stages": "agent.lab.bench.stage_times:child",
+    "jobs": "agent.lab.bench.jobs:child",
 }
 _REPO = Path(__file__).resolve().parents[3]
 

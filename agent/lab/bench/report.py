@@ -23,6 +23,7 @@ from pathlib import Path
 from agent.car.detect import kernels
 from agent.lab.bench import (
     clustering,
+    jobs,
     latency,
     mapquery,
     memory,
@@ -39,7 +40,7 @@ from agent.lab.bench.trips import (
     simulated_trip,
 )
 
-SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars", "stages")
+SECTIONS = ("clustering", "replay", "memory", "latency", "mapquery", "radars", "stages", "jobs")
 # issue 14's targets, on the dense trip (section g)
 TARGET_DENSE_X = 300.0
 TARGET_DECODE_FPS = 300_000.0
@@ -95,6 +96,7 @@ class Report:
     def __init__(self, out: Callable[[str], None]):
         self.out = out
         self.verdicts: list[tuple[str, bool | None, str]] = []
+        self.unmeasurable: set[str] = set()  # targets this machine cannot judge (n/a, no FAIL)
 
     def line(self, text: str = "") -> None:
         self.out(text)
@@ -660,13 +662,15 @@ def run_bench(cfg: BenchConfig, out: Callable[[str], None] = print) -> int:
         guarded("radars", section_radars, cfg, settings, rep)
     if "stages" in want:
         guarded("stages", section_stages, cfg, settings, rep)
+    if "jobs" in want:
+        guarded("jobs", jobs.section, cfg, settings, rep)
     rep.line()
     rep.line(f"Summary ({time.monotonic() - t0:.0f} s):")
     for name, ok, detail in rep.verdicts:
         rep.line(f"  {_verdict(ok)}  {name} ({detail})")
     if failed:
         return 2
-    return 0 if all(ok for _, ok, _ in rep.verdicts) else 1
+    return 0 if all(ok or name in rep.unmeasurable for name, ok, _ in rep.verdicts) else 1
 
 
 def main(argv: list[str] | None = None) -> int:  # pragma: no cover - python -m entry
