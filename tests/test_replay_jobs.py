@@ -18,11 +18,15 @@ import pytest
 from conftest import DATA, REPO
 
 from agent.car.message import renumber, segment_id
+from agent.car.replay_pool import PoolStatus, TripPool
+from agent.car.trip import find_trip
 from agent.cli.main import main
+from agent.cli.progress import pool_progress
 from agent.cli.replay import jobs_arg
 from agent.model.auth import add_key, load_keys, verify
 from agent.model.errors import InputError
 from agent.model.messages import read_messages
+from agent.model.vehicle import load_vehicle
 
 SHIPPED = REPO / "replay_logs"
 SECOND = DATA / "second-opinion"
@@ -145,6 +149,32 @@ def test_a_missing_trip_fails_the_same_way_with_two_workers(tmp_path, monkeypatc
         assert "nowhere: no such trip directory" in capsys.readouterr().err
         # the trip before it written, as one by one; the one after it never replayed
         assert sorted(p.name for p in (d / "out").iterdir()) == ["pilot.msgpack"]
+
+
+def test_the_pool_hands_back_in_trip_order_and_returns_bad_input(tmp_path):
+    trips = [find_trip(d) for d in (_broken_trip(tmp_path), TRIPS[0], TRIPS[2])]
+    seen: list[PoolStatus] = []
+    with TripPool([(f, load_vehicle(f.vehicle)) for f in trips], 2, seen.append, 0.01) as pool:
+        runs = [pool.result(i) for i in range(3)]
+    assert [r.name for r in runs] == ["broken", "pilot", "lot"]
+    assert isinstance(runs[0].error, InputError) and "radar.log" in str(runs[0].error)
+    assert runs[1].error is None and len(runs[2].messages) == 3
+    # each trip numbered from 1 by its worker: the parent gives the run's seq
+    assert [m["seq"] for m in runs[2].messages] == [1, 2, 3]
+    finished = [s for s in seen if s.finished is not None]
+    assert sorted(s.finished for s in finished) == ["broken", "lot", "pilot"]
+    assert [s.done for s in finished] == [1, 2, 3] and all(s.total == 3 for s in seen)
+    assert all(s.done < s.total for s in seen if s.finished is None)
+
+
+def test_pool_progress_lines(capsys):
+    show = pool_progress()
+    show(PoolStatus("lot", 2, 9, ("street",), 3.0))
+    show(PoolStatus(None, 2, 9, ("street", "pilot"), 12.4))
+    assert capsys.readouterr().err.splitlines() == [
+        "parkagent: lot replayed (2 of 9 trips)",
+        "parkagent: 2 of 9 trips replayed; replaying street, pilot (12 s)",
+    ]
 
 
 def test_jobs_option():
