@@ -52,6 +52,13 @@ def _written(runs) -> bytes:
     return b"".join(out)
 
 
+def _autogroup() -> bool:
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        return False
+
+
 def _cpu_s() -> float:
     """CPU time of this process and of its children that have ended (the pool's workers,
     once it is closed)."""
@@ -116,14 +123,26 @@ def section(cfg, settings: ChildSettings, rep) -> None:
         raise RuntimeError("the --jobs bench did not finish in 900 s")
     x = r["wall_1_s"] / r["wall_n_s"] if r["wall_n_s"] > 0 else 0.0
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    rep.line(f"    {'jobs':>6}  {'wall':>8}  {'speed-up':>8}  {'CPU, all processes':>18}")
-    rep.line(f"    {1:>6}  {r['wall_1_s']:>6.2f} s  {'1.00x':>8}  {r['cpu_1_s']:>16.2f} s")
-    rep.line(f"    {JOBS:>6}  {r['wall_n_s']:>6.2f} s  {x:>7.2f}x  {r['cpu_n_s']:>16.2f} s")
+    rep.line(f"    {'jobs':>6}  {'wall':>8}  {'speed-up':>8}  {'CPU, all processes':>18}  cores")
+    for jobs, wall, cpu, ratio in (
+        (1, r["wall_1_s"], r["cpu_1_s"], 1.0),
+        (JOBS, r["wall_n_s"], r["cpu_n_s"], x),
+    ):
+        rep.line(
+            f"    {jobs:>6}  {wall:>6.2f} s  {ratio:>7.2f}x  {cpu:>16.2f} s  "
+            f"{cpu / wall if wall > 0 else 0.0:>5.2f}"
+        )
     rep.line(
         f"    the same {r['bytes']:,} bytes of messages: {'yes' if r['same'] else 'NO'}; "
-        f"{r['cpus']} usable CPUs"
-        + (f"; load average {load:.1f} (other work takes CPU from both runs)" if load else "")
+        f"{r['cpus']} usable CPUs" + (f"; load average {load:.1f}" if load is not None else "")
     )
+    if load is not None and load > cpus and _autogroup():
+        # Linux's autogroup gives each session a fair share as a whole: with other
+        # sessions busy, a second worker adds no CPU to this one's share.
+        rep.line(
+            "    (a busy machine, and the scheduler shares the CPUs out per session "
+            "(autogroup): 'cores' is what this session got; the speed-up cannot exceed it)"
+        )
     rep.target(
         name,
         x >= TARGET_SPEEDUP and r["same"],
