@@ -50,6 +50,7 @@ TASKS = {
     "mapquery": "agent.lab.bench.mapquery:child",
     "stages": "agent.lab.bench.stage_times:child",
     "nmea_rate": "agent.lab.bench.nmea_rate:child",
+    "jobs": "agent.lab.bench.jobs:child",
 }
 _REPO = Path(__file__).resolve().parents[3]
 
