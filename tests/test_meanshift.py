@@ -7,6 +7,8 @@ sklearn takes tens of seconds) with a brute-force transcription of sklearn's alg
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from sklearn.cluster import MeanShift
@@ -268,3 +270,75 @@ def test_the_compiled_kernel_reads_nothing_beyond_its_tables():
     got = fast.sums(np.array([[500.0, 5.0], [-300.0, 5.0], [5.0, 5.0]]))
     assert got[0, 4] == 0 and got[1, 4] == 0
     assert got[2, 4] == np.sum(np.hypot(P[:, 0] - 5.0, P[:, 1] - 5.0) <= 2.0)
+
+
+def test_compiled_sums_do_not_depend_on_the_query_order():
+    """Many queries are sorted into cell order for the kernel and put back: each row is
+    the query's own sums, bit for bit, as if it had been asked alone."""
+    rng = np.random.default_rng(34)
+    P = dense_slow_pass_row(6000, rng)
+    P = P - P.min(axis=0)
+    fast = meanshift._DiscIndex(P, 2.0, compiled=True)
+    Q = np.concatenate([P[rng.permutation(len(P))[:2000]], P[:300] + rng.normal(0, 0.3, (300, 2))])
+    Q = np.maximum(Q, 0.0)
+    assert len(Q) >= meanshift._SORT_MIN_QUERIES
+    got = fast.sums(Q)
+    alone = np.concatenate([fast.sums(Q[i : i + 1]) for i in range(0, len(Q), 7)])
+    assert got[::7].tobytes() == alone.tobytes()
+    assert fast.sums(Q[::-1])[::-1].tobytes() == got.tobytes()
+
+
+def _sums_in_the_kernels_order(ix: meanshift._DiscIndex, cx: float, cy: float) -> list:
+    """One query's sums written out in Python floats (IEEE doubles, the same operations),
+    in the order _kernels.c documents: the inner runs strip by strip, then the lower and
+    the upper band's samples inside, each added in turn; (inner + lower) + upper."""
+    h, h2, s, eps, inv_t = ix.h, ix.h2, ix.s, ix.eps, 1.0 / ix.t
+    inner, low, up = [0.0] * 5, [0.0] * 5, [0.0] * 5
+    j0 = math.floor((cx - h - eps) / s) + ix.pad
+    cyt = cy * inv_t + float(ix.K)
+    for j in range(j0, j0 + ix.ncol):
+        if j < 0 or j >= ix.lo.size or ix.empty[j]:
+            continue
+        u = cx - float(j - ix.pad) * s
+        dxn = max(max(u - (s + eps), -u - eps), 0.0)
+        dxf = max(u, s - u) + eps
+        a_max = -1.0 if dxn > h else math.sqrt(max(h2 - dxn * dxn, 0.0)) * inv_t + eps * inv_t
+        a_min = math.sqrt(max(h2 - dxf * dxf, 0.0)) * inv_t - eps * inv_t
+        lo, hi, off = int(ix.lo[j]), int(ix.hi[j]), int(ix.off[j])
+        r_in0 = min(max(math.ceil(cyt - a_min), lo), hi)
+        r_in1 = min(max(int(cyt + a_min), r_in0), hi)
+        r_out0 = min(max(int(cyt - a_max), lo), r_in0)
+        r_out1 = min(max(int(cyt + a_max) + 1, r_in1), hi)
+        ia, ib, ic, idd = (int(ix.cs[r + off]) for r in (r_out0, r_in0, r_in1, r_out1))
+        for k in range(5):
+            inner[k] += float(ix.pre[ic, k]) - float(ix.pre[ib, k])
+        for acc, (a, b) in ((low, (ia, ib)), (up, (ic, idd))):
+            for i in range(a, b):
+                dx, dy = float(ix.xy[i, 0]) - cx, float(ix.xy[i, 1]) - cy
+                if dx * dx + dy * dy <= h2:
+                    for k in range(5):
+                        acc[k] += float(ix.vals[i, k])
+    return [(inner[k] + low[k]) + up[k] for k in range(5)]
+
+
+def test_compiled_sums_are_added_in_the_documented_order():
+    """The messages follow the last bit of a mean (tests/test_same_messages.py): the
+    kernel's floats are those of its documented order of additions, exactly."""
+    rng = np.random.default_rng(35)
+    P = dense_slow_pass_row(4000, rng)
+    P = P - P.min(axis=0)
+    fast = meanshift._DiscIndex(P, 2.0, compiled=True)
+    Q = np.maximum(np.concatenate([P[:40], P[40:80] + rng.normal(0, 0.4, (40, 2))]), 0.0)
+    got = fast.sums(Q)
+    want = np.array([_sums_in_the_kernels_order(fast, float(x), float(y)) for x, y in Q])
+    assert got.tobytes() == want.tobytes()
+
+
+def test_merge_sorted_is_numpy_insert():
+    rng = np.random.default_rng(36)
+    keys = np.unique(rng.integers(0, 2**63, 3000, dtype=np.uint64))
+    pick = rng.random(keys.size) < 0.3
+    a, b = keys[~pick], keys[pick]
+    at = np.searchsorted(a, b)
+    assert np.array_equal(meanshift._merge_sorted(a, b, at), np.insert(a, at, b))
+    assert np.array_equal(meanshift._merge_sorted(a[:0], b, at * 0), b)

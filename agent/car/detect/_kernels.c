@@ -9,9 +9,10 @@
  * query at a time. The numpy version spends ~80 % of its time gathering the samples of the
  * boundary band (the cells the circle's edge may cross) into temporaries and summing them
  * with reduceat: ~30 ns a sample in memory traffic for ~2 ns of arithmetic. Here each band
- * sample is read once from the sorted arrays, tested and added in registers. The same
- * neighbour sets: the cells' classification and the exact test are the same float
- * expressions. (The sums can differ in their last bits: numpy's reduceat adds pairwise,
+ * sample is read once from the sorted arrays and tested; the indices of those inside are
+ * then summed in a second loop (see parkagent_disc_sums for the order of the sums, which
+ * fixes the floats). The same neighbour sets: the cells' classification and the exact test
+ * are the same float expressions. (The sums can differ in their last bits: numpy's reduceat adds pairwise,
  * this adds in turn; the identity weights and counts, integers, are exact either way.)
  *
  * parkagent_seen_mask: agent/car/detect/observed.py's seen_mask, the OR over (point, pose,
@@ -37,49 +38,82 @@ static inline int64_t clip64(int64_t v, int64_t a, int64_t b)
     return v;
 }
 
-static inline void band(const double *xy, const double *vals, int64_t k0, int64_t k1, double cx,
-                        double cy, double h2, double *acc)
+/* fmax, floor and ceil without the libm calls (without SSE4.1 the compiler calls them; ~60
+ * calls a query). The same values: the operands are finite (no NaN), and a zero's sign
+ * cannot matter where max2 is used (it is squared, or 0.0 is added or multiplied to it);
+ * the casts are exact for |v| < 2**63, which the callers' int64 casts assume anyway. */
+static inline double max2(double a, double b) { return a > b ? a : b; }
+
+static inline int64_t floor64(double v)
+{
+    int64_t t = (int64_t)v; /* truncation toward zero */
+    return t - ((double)t > v);
+}
+
+static inline int64_t ceil64(double v)
+{
+    int64_t t = (int64_t)v;
+    return t + ((double)t < v);
+}
+
+/* The samples k0 .. k1 - 1 of a band run tested one by one with the exact test; the indices
+ * of those inside are appended to buf (branch-free: the index is always written, and the
+ * count moves on only for a sample inside; about half the band is inside, a branch would
+ * mispredict half the time). Returns the new count. */
+static inline int64_t band_inside(const double *xy, int64_t k0, int64_t k1, double cx,
+                                  double cy, double h2, int64_t *buf, int64_t nb)
 {
     for (int64_t k = k0; k < k1; k++) {
         double dx = xy[2 * k] - cx;
         double dy = xy[2 * k + 1] - cy;
-        /* branch-free: about half the band is inside, a branch would mispredict half
-         * the time. v * 1.0 is v and acc + v * 0.0 is acc, bit for bit. */
-        double in = (double)(dx * dx + dy * dy <= h2);
-        const double *v = vals + NV * k;
-        for (int c = 0; c < NV; c++)
-            acc[c] += v[c] * in;
+        buf[nb] = k;
+        nb += dx * dx + dy * dy <= h2;
     }
+    return nb;
 }
 
 /* For each of the m queries C (m, 2): sums (m, 5) of (x, y, w1, w2, 1) over the samples
- * within h. The tables are _DiscIndex's: xy (n, 2) and vals (n, 5) in cell order, pre
- * (n + 1, 5) the prefix sums of vals, cs the cells' first sample, and per strip (ntab of
- * them, padded) lo, hi, off and empty. */
-void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const double *vals,
-                        const double *pre, const int64_t *cs, const int64_t *lo,
-                        const int64_t *hi, const int64_t *off, const uint8_t *empty,
-                        int64_t ntab, double h, double h2, double s, double inv_t, double eps,
-                        double K, int64_t pad, int64_t ncol, double *tot)
+ * within h. The tables are _DiscIndex's: xy (n, 2) and the identity weights w (n, 2, as
+ * int64) in cell order, pre (n + 1, 5) the prefix sums of (x, y, w1, w2, 1), cs the cells' first sample,
+ * and per strip (ntab of them, padded) lo, hi, off and empty; scratch: 2 n + 4 ncol indices.
+ *
+ * The floats are those of the numpy twin's classification and of this order of sums, which
+ * must not change (the clusterings, and so the messages, follow the last bit of a mean):
+ * per query, the inner runs' prefix differences added strip by strip; the lower band's
+ * samples inside the disc added in turn, strips in order and samples in cell order, and
+ * likewise the upper band's; the total (inner + lower) + upper. The two bands' x and y are
+ * two separate chains of additions, summed here in one loop so that they overlap; a sample
+ * outside adds nothing (adding v * 0.0 = +0.0 to a sum >= 0 changes no bit, so skipping it
+ * is the same float). The weights and the count are integers below 2**53, exact in any
+ * order and in int64 as in float64. */
+void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const int64_t *w,
+                         const double *pre, const int64_t *cs, const int64_t *lo,
+                         const int64_t *hi, const int64_t *off, const uint8_t *empty,
+                         int64_t ntab, double h, double h2, double s, double inv_t, double eps,
+                         double K, int64_t pad, int64_t ncol, int64_t n, int64_t *scratch,
+                         double *tot)
 {
+    int64_t *blo = scratch, *bhi = scratch + n;
+    int64_t *run = scratch + 2 * n; /* per strip: the lower and upper bands' runs */
     for (int64_t q = 0; q < m; q++) {
         double cx = C[2 * q], cy = C[2 * q + 1];
-        double in[NV] = {0}, lo_b[NV] = {0}, hi_b[NV] = {0};
-        int64_t j0 = (int64_t)floor((cx - h - eps) / s) + pad;
+        double in[NV] = {0};
+        int64_t nlo = 0, nhi = 0, nrun = 0;
+        int64_t j0 = floor64((cx - h - eps) / s) + pad;
         double cyt = cy * inv_t + K;
         for (int64_t c = 0; c < ncol; c++) {
             int64_t j = j0 + c;
             if (j < 0 || j >= ntab || empty[j])
                 continue; /* no samples there (beyond the table: a query off the cloud) */
             double u = cx - (double)(j - pad) * s;
-            double dxn = fmax(fmax(u - (s + eps), -u - eps), 0.0);
-            double dxf = fmax(u, s - u) + eps;
-            double a_max = sqrt(fmax(h2 - dxn * dxn, 0.0)) * inv_t + eps * inv_t;
+            double dxn = max2(max2(u - (s + eps), -u - eps), 0.0);
+            double dxf = max2(u, s - u) + eps;
+            double a_max = sqrt(max2(h2 - dxn * dxn, 0.0)) * inv_t + eps * inv_t;
             if (dxn > h)
                 a_max = -1.0;
-            double a_min = sqrt(fmax(h2 - dxf * dxf, 0.0)) * inv_t - eps * inv_t;
+            double a_min = sqrt(max2(h2 - dxf * dxf, 0.0)) * inv_t - eps * inv_t;
             int64_t l = lo[j], hh = hi[j], o = off[j];
-            int64_t r_in0 = clip64((int64_t)ceil(cyt - a_min), l, hh);
+            int64_t r_in0 = clip64(ceil64(cyt - a_min), l, hh);
             int64_t r_in1 = clip64((int64_t)(cyt + a_min), r_in0, hh);
             int64_t r_out0 = clip64((int64_t)(cyt - a_max), l, r_in0);
             int64_t r_out1 = clip64((int64_t)(cyt + a_max) + 1, r_in1, hh);
@@ -88,12 +122,50 @@ void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const dou
             const double *pc = pre + NV * ic, *pb = pre + NV * ib;
             for (int k = 0; k < NV; k++)
                 in[k] += pc[k] - pb[k];
-            band(xy, vals, ia, ib, cx, cy, h2, lo_b);
-            band(xy, vals, ic, id, cx, cy, h2, hi_b);
+            run[4 * nrun] = ia, run[4 * nrun + 1] = ib;
+            run[4 * nrun + 2] = ic, run[4 * nrun + 3] = id;
+            nrun++;
+        }
+        /* the bands after all the strips' arithmetic: that overlaps, not broken by the
+         * bands' loops (whose exits mispredict) */
+        for (int64_t r = 0; r < nrun; r++) {
+            nlo = band_inside(xy, run[4 * r], run[4 * r + 1], cx, cy, h2, blo, nlo);
+            nhi = band_inside(xy, run[4 * r + 2], run[4 * r + 3], cx, cy, h2, bhi, nhi);
+        }
+        double lx = 0.0, ly = 0.0, hx = 0.0, hy = 0.0;
+        int64_t l1 = 0, l2 = 0, h1 = 0, h2w = 0; /* integer adds: off the FP units */
+        int64_t both = nlo < nhi ? nlo : nhi, a = 0;
+        for (; a < both; a++) {
+            int64_t k = blo[a], g = bhi[a];
+            lx += xy[2 * k];
+            ly += xy[2 * k + 1];
+            l1 += w[2 * k];
+            l2 += w[2 * k + 1];
+            hx += xy[2 * g];
+            hy += xy[2 * g + 1];
+            h1 += w[2 * g];
+            h2w += w[2 * g + 1];
+        }
+        for (int64_t b = a; b < nlo; b++) {
+            int64_t k = blo[b];
+            lx += xy[2 * k];
+            ly += xy[2 * k + 1];
+            l1 += w[2 * k];
+            l2 += w[2 * k + 1];
+        }
+        for (int64_t b = a; b < nhi; b++) {
+            int64_t g = bhi[b];
+            hx += xy[2 * g];
+            hy += xy[2 * g + 1];
+            h1 += w[2 * g];
+            h2w += w[2 * g + 1];
         }
         double *out = tot + NV * q;
-        for (int k = 0; k < NV; k++)
-            out[k] = (in[k] + lo_b[k]) + hi_b[k];
+        out[0] = (in[0] + lx) + hx;
+        out[1] = (in[1] + ly) + hy;
+        out[2] = (in[2] + (double)l1) + (double)h1;
+        out[3] = (in[3] + (double)l2) + (double)h2w;
+        out[4] = (in[4] + (double)nlo) + (double)nhi;
     }
 }
 

@@ -29,7 +29,7 @@ def _load():
     lib = ctypes.CDLL(_kernels.__file__)
     # ctypes releases the GIL for the call: the daemon's receive thread runs meanwhile
     lib.parkagent_disc_sums.argtypes = [_I64] + [_PTR] * 9 + [_I64] + [_F64] * 6 + [_I64] * 2
-    lib.parkagent_disc_sums.argtypes += [_PTR]
+    lib.parkagent_disc_sums.argtypes += [_I64, _PTR, _PTR]
     lib.parkagent_disc_sums.restype = None
     lib.parkagent_seen_mask.argtypes = [_I64, _PTR, _I64] + [_PTR] * 5 + [_I64, _PTR, _F64]
     lib.parkagent_seen_mask.argtypes += [_PTR]

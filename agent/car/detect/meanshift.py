@@ -75,6 +75,7 @@ _STRIP_DIV = 4  # strip width h / 4
 _CELL_DIV = 128
 _MAX_CELLS_PER_POINT = 4  # beyond this many cells per sample, coarser cells (see _CELL_DIV)
 _QUERY_CHUNK = 1024  # query points per vectorised pass: temporaries stay in the CPU cache
+_SORT_MIN_QUERIES = 256  # fewer queries than this go unsorted (the sort would cost more)
 _CAND_CHUNK = 1 << 20  # boundary-band samples per vectorised pass (bounds memory)
 
 
@@ -132,6 +133,7 @@ class _DiscIndex:
                 break
             t *= 2.0  # a sprawling cloud: coarser cells, same exact answer
         self.t = t
+        self.y_cells = float(np.ceil(P[:, 1].max() / t) + 2)  # cells along a strip, at most
         # Strip j owns global cell ids base[j] .. base[j] + ny[j] - 1, plus one spare id so
         # that cs[base[j] + ny[j]] is the strip's end.
         base = np.concatenate([[0], np.cumsum(ny + 1)[:-1]])
@@ -173,7 +175,7 @@ class _DiscIndex:
                 np.ascontiguousarray(a, dtype=dt)
                 for a, dt in (
                     (self.xy, np.float64),
-                    (self.vals, np.float64),
+                    (w, np.int64),  # integers: exact as int64
                     (self.pre, np.float64),
                     (self.cs, np.int64),
                     (self.lo, np.int64),
@@ -189,7 +191,15 @@ class _DiscIndex:
         m = C.shape[0]
         tot = np.empty((m, 5))
         if self.kernel is not None and m:
+            # The queries in cell order (strip by strip, along each): consecutive queries
+            # read the same cells and strips while they are in the cache. A query's sums
+            # are its own, whatever the order.
+            o = None
+            if m >= _SORT_MIN_QUERIES:
+                o = np.argsort(np.floor(C[:, 0] / self.s) * self.y_cells + C[:, 1] / self.t)
+                C = C[o]
             Cc = np.ascontiguousarray(C, dtype=np.float64)
+            scratch = np.empty(2 * self.xy.shape[0] + 4 * self.ncol, np.int64)  # see _kernels.c
             self.kernel(
                 m,
                 Cc.ctypes.data,
@@ -203,8 +213,14 @@ class _DiscIndex:
                 float(self.K),
                 self.pad,
                 self.ncol,
+                self.xy.shape[0],
+                scratch.ctypes.data,
                 tot.ctypes.data,
             )
+            if o is not None:
+                out = np.empty_like(tot)
+                out[o] = tot
+                return out
             return tot
         for a in range(0, m, _QUERY_CHUNK):
             tot[a : a + _QUERY_CHUNK] = self._sums(C[a : a + _QUERY_CHUNK])
@@ -340,6 +356,18 @@ _K1 = np.uint64(0x9E3779B97F4A7C15)
 _K2 = np.uint64(0xC2B2AE3D27D4EB4F)
 
 
+def _merge_sorted(a: np.ndarray, b: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Sorted ``a`` with the sorted ``b`` (none of them in ``a``) inserted, ``at`` being
+    ``np.searchsorted(a, b)``: ``np.insert``'s result, a few times faster on long arrays."""
+    out = np.empty(a.size + b.size, a.dtype)
+    slot = at + np.arange(b.size)
+    keep = np.ones(out.size, dtype=bool)
+    keep[slot] = False
+    out[slot] = b
+    out[keep] = a
+    return out
+
+
 def _climb(
     P: np.ndarray, index: _DiscIndex, h: float, max_iter: int, merge_across: bool
 ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -388,17 +416,19 @@ def _climb(
         key = key[order]
         first = np.concatenate([[True], key[1:] != key[:-1]])
         key, go = key[first], go[order[first]]
-        if merge_across and seen.size:
-            at = np.minimum(np.searchsorted(seen, key), seen.size - 1)
-            fresh = seen[at] != key
-            if not fresh.all():
-                last_drop = it
-            key, go = key[fresh], go[fresh]
-            if go.size == 0:
-                break
         if merge_across:
-            seen = np.insert(seen, np.searchsorted(seen, key), key)  # key: sorted, new
-        pos = new[np.sort(go)]
+            at = np.searchsorted(seen, key)  # where each key is, or would go, in seen
+            if seen.size:
+                fresh = seen[np.minimum(at, seen.size - 1)] != key
+                if not fresh.all():
+                    last_drop = it
+                key, go, at = key[fresh], go[fresh], at[fresh]
+                if go.size == 0:
+                    break
+            seen = _merge_sorted(seen, key, at)
+        moving = np.zeros(new.shape[0], dtype=bool)
+        moving[go] = True  # the seeds in their order: a mask, not a sort of go
+        pos = new[moving]
     if merge_across and last_drop + it > max_iter:
         return None
     return np.concatenate(found_c), np.concatenate(found_n)
