@@ -13,21 +13,16 @@ the service's MemoryDenyWriteExecute=yes forbids; this is compiled once, at inst
 from __future__ import annotations
 
 import ctypes
-import os
+
+from agent.car import cext
 
 _PTR, _I64, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 
 
 def _load():
-    if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
+    lib = cext.load("agent.car.detect._kernels")
+    if lib is None:
         return None
-    try:
-        # (b) here: the C extension is optional (built only where there is a compiler)
-        from agent.car.detect import _kernels
-    except ImportError:
-        return None
-    lib = ctypes.CDLL(_kernels.__file__)
-    # ctypes releases the GIL for the call: the daemon's receive thread runs meanwhile
     lib.parkagent_disc_sums.argtypes = [_I64] + [_PTR] * 9 + [_I64] + [_F64] * 6 + [_I64] * 2
     lib.parkagent_disc_sums.argtypes += [_I64, _PTR, _PTR]
     lib.parkagent_disc_sums.restype = None

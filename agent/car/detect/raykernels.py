@@ -10,21 +10,16 @@ change apart.
 from __future__ import annotations
 
 import ctypes
-import os
+
+from agent.car import cext
 
 _PTR, _I64, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 
 
 def _load():
-    if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
+    lib = cext.load("agent.car.detect._rays")
+    if lib is None:
         return None
-    try:
-        # (b) here: the C extension is optional (built only where there is a compiler)
-        from agent.car.detect import _rays
-    except ImportError:
-        return None
-    lib = ctypes.CDLL(_rays.__file__)
-    # ctypes releases the GIL for the call: the daemon's receive thread runs meanwhile
     lib.parkagent_ray_pairs.argtypes = [_I64] + [_PTR] * 20
     lib.parkagent_ray_pairs.restype = _I64
     lib.parkagent_pairs_near.argtypes = [_I64, _PTR, _PTR, _I64, _PTR, _PTR, _F64, _I64]

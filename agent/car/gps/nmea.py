@@ -288,17 +288,9 @@ def _latlon_fast(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[fl
         and lon_f.isascii()
     ):
         return _latlon(lat_f, lat_dir, lon_f, lon_dir)
-    lat = float(lat_f[: i - 2]) + float(lat_f[i - 2 :]) / 60
-    lon = float(lon_f[: j - 2]) + float(lon_f[j - 2 :]) / 60
-    if lat_dir == "S":
-        lat = -lat
-    if lon_dir == "W":
-        lon = -lon
-    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
-        return None
-    if lat == 0.0 and lon == 0.0:
-        return None
-    return lat, lon
+    return _position(
+        lat_f[: i - 2], lat_f[i - 2 :], lat_dir, lon_f[: j - 2], lon_f[j - 2 :], lon_dir
+    )
 
 
 def _position(

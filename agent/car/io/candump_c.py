@@ -9,23 +9,19 @@ with PARKAGENT_KERNELS=numpy, ``parse_block`` returns None and the numpy path re
 from __future__ import annotations
 
 import ctypes
-import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from agent.car import cext
 
 MAX_NAMES = 64  # distinct interface names a block may hold on this path (_candump.c)
 
 
 def _load():
-    if os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
+    lib = cext.load("agent.car.io._candump")
+    if lib is None:
         return None
-    try:
-        # (b) here: the C extension is optional (built only where there is a compiler)
-        from agent.car.io import _candump
-    except ImportError:
-        return None
-    lib = ctypes.CDLL(_candump.__file__)
     p, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.parkagent_candump_block.argtypes = [p, i64, i64] + [p] * 12
     lib.parkagent_candump_block.restype = i64
