@@ -112,3 +112,22 @@ def test_near_plain_lines_go_where_the_numpy_path_puts_them(tmp_path, monkeypatc
     _assert_same(fast, ref)
     assert s1 == s2
     assert sum(len(b) for b in ref) > len(NEAR_PLAIN) and s2  # frames and skips both
+
+
+def test_a_block_of_plain_lines_only(tmp_path, monkeypatch):
+    # Every line plain (the compiled path's whole-block case), names that candump's number
+    # rule makes one ("007" and "7"), classic and CAN FD frames mixed.
+    lines = []
+    for i in range(200):
+        iface = ("007", "7", "can0", "vcan12")[i % 4]
+        frame = (
+            f"60A##1{i % 256:02X}" + "00" * 11 if i % 7 == 0 else f"{i % 0x7FF:03X}#{i % 256:02X}"
+        )
+        lines.append(f"(1715695203.{i:06d}) {iface} {frame}")
+    path = tmp_path / "radar.log"
+    path.write_text("\n".join(lines) + "\n")
+    fast, s1 = _read(path, True, monkeypatch)
+    ref, s2 = _read(path, False, monkeypatch)
+    _assert_same(fast, ref)
+    assert s1 == s2 == [] and sum(len(b) for b in ref) == 200
+    assert set(ref[0].channels) == {"7", "can0", "vcan12"} and ref[0].width == 64

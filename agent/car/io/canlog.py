@@ -603,6 +603,26 @@ def _parse_layout(lay: dict, M: np.ndarray):
     return ok, t, id_val, data, iface
 
 
+def _batch_of(fast: candump_c.ParsedBlock) -> FrameBatch:
+    """The FrameBatch of a block the compiled path parsed whole: what ``_Block.batch`` would
+    give for it (channel codes in the order the names first appear, 8 bytes wide unless a
+    frame carries more)."""
+    index: dict[str, int] = {}
+    codes = np.array(
+        [index.setdefault(_channel_name(nm), len(index)) for nm in fast.names], np.int16
+    )
+    wide = bool((fast.nbytes > 8).any())
+    return FrameBatch(
+        t=fast.t,
+        can_id=fast.can_id,
+        dlc=fast.nbytes,
+        data=fast.data if wide else np.ascontiguousarray(fast.data[:, :8]),
+        channel=codes[fast.name],
+        channels=tuple(index) or ("",),
+        fd=fast.fd,
+    )
+
+
 def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
     """(FrameBatch, non-blank lines, lines) of a block of whole lines (ending in a newline);
     line numbers from line_base + 1."""
@@ -613,6 +633,8 @@ def _parse_block(block: bytes, line_base: int, path: Path, skips: SkipCounter):
         n = len(starts)
         if n == 0:
             return FrameBatch.empty(), 0, 0
+        if fast.ok.all():  # the usual block: its arrays are the batch, no copy through _Block
+            return _batch_of(fast), n, n
         out = _Block(n)
         rows = np.flatnonzero(fast.ok)
         if rows.size:
