@@ -150,8 +150,8 @@ class Daemon:
     # -- the main loop ------------------------------------------------------------------
 
     def run(self) -> int:
-        # scikit-learn is imported at the first SVM fit: here, before "ready", so that the
-        # first message does not carry the ~1 s import (nor the main loop its GIL stall)
+        # The SVM's binding is loaded at the first fit (agent.model.native; scikit-learn's
+        # whole ~1 s import where that falls back): here, before "ready", not in a message
         margins.preload()
         self._worker.start()
         for r in self.p.readers:
