@@ -193,6 +193,19 @@ def _num(v) -> float:
     return f if math.isfinite(f) else math.nan
 
 
+def _signed(lat: float, lat_dir: str, lon: float, lon_dir: str) -> tuple[float, float] | None:
+    """Degrees signed by their hemispheres; None off the globe or at the fake 0/0."""
+    if lat_dir == "S":
+        lat = -lat
+    if lon_dir == "W":
+        lon = -lon
+    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
+        return None
+    if lat == 0.0 and lon == 0.0:
+        return None
+    return lat, lon
+
+
 def _latlon(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[float, float] | None:
     """Signed degrees from the four position fields, or None for an empty, malformed or 0/0
     position.
@@ -209,15 +222,7 @@ def _latlon(lat_f: str, lat_dir: str, lon_f: str, lon_dir: str) -> tuple[float, 
         lon = dm_to_sd(lon_f)
     except (TypeError, ValueError):
         return None
-    if lat_dir == "S":
-        lat = -lat
-    if lon_dir == "W":
-        lon = -lon
-    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
-        return None
-    if lat == 0.0 and lon == 0.0:
-        return None
-    return lat, lon
+    return _signed(lat, lat_dir, lon, lon_dir)
 
 
 # The usual RMC and GGA line, whole: an optional host prefix, one sentence (no other '$',
@@ -300,15 +305,7 @@ def _position(
     them (the same floats)."""
     lat = float(lat_d) + float(lat_m) / 60
     lon = float(lon_d) + float(lon_m) / 60
-    if lat_dir == "S":
-        lat = -lat
-    if lon_dir == "W":
-        lon = -lon
-    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90.0 or abs(lon) > 180.0:
-        return None
-    if lat == 0.0 and lon == 0.0:
-        return None
-    return lat, lon
+    return _signed(lat, lat_dir, lon, lon_dir)
 
 
 def _num_fast(v: str) -> float:
