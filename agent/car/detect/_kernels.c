@@ -56,6 +56,21 @@ static inline int64_t ceil64(double v)
     return t + ((double)t < v);
 }
 
+/* The samples idx[from, to) added on to one band's sums, in turn: the longer band's rest
+ * after the two bands' common part (the same additions, in the same order, as there). */
+static inline void add_rest(const double *xy, const int64_t *w, const int64_t *idx,
+                            int64_t from, int64_t to, double *x, double *y, int64_t *w1,
+                            int64_t *w2)
+{
+    for (int64_t b = from; b < to; b++) {
+        int64_t k = idx[b];
+        *x += xy[2 * k];
+        *y += xy[2 * k + 1];
+        *w1 += w[2 * k];
+        *w2 += w[2 * k + 1];
+    }
+}
+
 /* The samples k0 .. k1 - 1 of a band run tested one by one with the exact test; the indices
  * of those inside are appended to buf (branch-free: the index is always written, and the
  * count moves on only for a sample inside; about half the band is inside, a branch would
@@ -146,20 +161,8 @@ void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const int
             h1 += w[2 * g];
             h2w += w[2 * g + 1];
         }
-        for (int64_t b = a; b < nlo; b++) {
-            int64_t k = blo[b];
-            lx += xy[2 * k];
-            ly += xy[2 * k + 1];
-            l1 += w[2 * k];
-            l2 += w[2 * k + 1];
-        }
-        for (int64_t b = a; b < nhi; b++) {
-            int64_t g = bhi[b];
-            hx += xy[2 * g];
-            hy += xy[2 * g + 1];
-            h1 += w[2 * g];
-            h2w += w[2 * g + 1];
-        }
+        add_rest(xy, w, blo, a, nlo, &lx, &ly, &l1, &l2);
+        add_rest(xy, w, bhi, a, nhi, &hx, &hy, &h1, &h2w);
         double *out = tot + NV * q;
         out[0] = (in[0] + lx) + hx;
         out[1] = (in[1] + ly) + hy;
