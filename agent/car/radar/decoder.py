@@ -577,83 +577,110 @@ class RadarDecoder:
     ) -> tuple[list[_Cycle], _Rows]:
         """Cycles of the batch's object frames (``rows``) and of ``timing``: (batch index,
         sensor) of the frames of empty slots, which shape the cycles and are otherwise
-        dropped."""
+        dropped.
+
+        All sensors in one pass: each sensor's segment is its bus's frames of the batch
+        (every frame with one bus), the segments laid end to end, and the running maxima
+        and sums taken over the whole and read back per segment (a replay pushes seconds
+        of six radars at a time, and one pass per sensor was mostly numpy's per-call cost).
+        """
         gap = self.profile.cycle_gap_s
-        closed: list[_Cycle] = []
-        row_idx = rows.pos - pos[0] if len(pos) else np.empty(0, np.int64)  # batch indices
+        n = len(pos)
+        row_idx = rows.pos - pos[0]  # batch indices
         t_idx, t_sensor = timing if timing is not None else (np.empty(0, np.int64), None)
-        sensors = set(np.unique(rows.sensor).tolist()) | set(self._open)
+        # The sensor of each frame of the batch that is one of its object frames (-1: none).
+        owner = np.full(n, -1, np.int64)
+        owner[row_idx] = rows.sensor
         if t_idx.size:
-            sensors |= set(np.unique(t_sensor).tolist())
-        by_bus: dict[int, np.ndarray] = {}
-        for s in sorted(sensors):
-            sel = np.flatnonzero(rows.sensor == s)
-            op = self._open.pop(s, None)
-            # Only the frames of the sensor's own bus time its cycles (_same_bus): with
-            # several buses, the work is done on those alone.
-            if self._multi:
-                b = self._bus_of.get(s, 0)
-                if b not in by_bus:
-                    by_bus[b] = np.flatnonzero(self._fbus == b)
-                sub = by_bus[b]
-                pos_s, t_s = pos[sub], t[sub]
-                r_loc = np.searchsorted(sub, row_idx[sel])
-                t_loc = np.searchsorted(sub, t_idx[t_sensor == s]) if t_idx.size else t_idx
+            owner[t_idx] = t_sensor
+        present = np.flatnonzero(np.bincount(owner + 1)[1:]).tolist()
+        sensors = sorted(set(present) | set(self._open))
+        if not sensors:
+            return [], rows
+        ops = [self._open.pop(s, None) for s in sensors]
+        # Each sensor's segment: its bus's frames, in batch order.
+        if self._multi:
+            bus = self._fbus
+            sbus = np.array([self._bus_of.get(s, 0) for s in sensors], np.int64)
+            nb = max(int(bus.max()), int(sbus.max())) + 1
+            by_bus = np.argsort(bus, kind="stable")
+            count = np.bincount(bus, minlength=nb)
+            b_lo = np.concatenate([[0], np.cumsum(count)[:-1]])
+            seg_len = count[sbus]
+        else:
+            by_bus = np.arange(n)
+            b_lo = np.zeros(1, np.int64)
+            sbus = np.zeros(len(sensors), np.int64)
+            seg_len = np.full(len(sensors), n, np.int64)
+        seg_lo = np.concatenate([[0], np.cumsum(seg_len)])
+        total = int(seg_lo[-1])
+        if total == 0:  # nothing on their buses in this push: their cycles stay open
+            self._open.update((s, op) for s, op in zip(sensors, ops, strict=True) if op)
+            return [], rows
+        seg = np.repeat(np.arange(len(sensors)), seg_len)  # the segment of each element
+        lo = seg_lo[:-1][seg]
+        frame = by_bus[np.arange(total) - lo + b_lo[sbus][seg]]  # batch index of each element
+        t_v, pos_v = t[frame], pos[frame]
+        seg_sensor = np.array(sensors, np.int64)
+        mine = owner[frame] == seg_sensor[seg]
+        has_op = np.array([op is not None for op in ops], bool)
+        op_t = np.array([op.t_ref if op is not None else 0.0 for op in ops], np.float64)
+        # Time of the sensor's latest object frame before each element (in its segment).
+        k = np.arange(total)
+        run = np.maximum.accumulate(np.where(mine, k, -1))
+        prev = np.concatenate([[-1], run])[:total]
+        own_prev = prev >= lo
+        has_prev = own_prev | has_op[seg]
+        prev_t = np.where(own_prev, t_v[np.maximum(prev, 0)], op_t[seg])
+        viol = has_prev & (np.abs(t_v - prev_t) > gap)
+        nviol = np.cumsum(viol)
+        # An object frame opens a new cycle if there is no open one or a frame since the
+        # sensor's previous one broke the gap (nviol grew).
+        before = np.concatenate([[0], nviol])[seg_lo[:-1]]  # nviol before each segment
+        prev_n = np.where(own_prev, nviol[np.maximum(prev, 0)], before[seg])
+        new_all = mine & (~has_prev | (nviol > prev_n))
+        # Cycles in sensor order, each sensor's open one first: the cycle of each element.
+        n_ops = np.cumsum(has_op)
+        cyc = np.cumsum(new_all) - 1 + n_ops[seg]
+        new_k = np.flatnonzero(new_all)
+        new_seg = seg[new_k]
+        cuts = np.searchsorted(new_seg, np.arange(len(sensors) + 1)).tolist()
+        new_pos, new_t = pos_v[new_k].tolist(), t_v[new_k].tolist()
+        cycles: list[_Cycle] = []
+        cyc_seg: list[int] = []
+        for g, (s, op) in enumerate(zip(sensors, ops, strict=True)):
+            if op is not None:
+                cycles.append(op)
+            for i in range(cuts[g], cuts[g + 1]):
+                cycles.append(_Cycle(new_pos[i], s, new_t[i], -1, -1, new_t[i], gap))
+            cyc_seg += [g] * (len(cycles) - len(cyc_seg))
+        keys = np.array([c.key for c in cycles], np.int64)
+        at = np.full(n, -1, np.int64)  # each batch frame's element in its sensor's segment
+        m_idx = np.flatnonzero(mine)
+        at[frame[m_idx]] = m_idx
+        rows.key[:] = keys[cyc[at[row_idx]]]
+        # Each cycle's last element; it closes at the first gap-breaking one after it.
+        last_k = np.full(len(cycles), -1, np.int64)  # -1: none in this batch
+        if m_idx.size:  # cycles grow with the element index: each one's last element
+            cm = cyc[m_idx]
+            ends = np.append(np.flatnonzero(cm[1:] != cm[:-1]), cm.size - 1)
+            last_k[cm[ends]] = m_idx[ends]
+        cseg = np.array(cyc_seg, np.int64)
+        has = last_k >= 0
+        last_t = np.where(has, t_v[np.maximum(last_k, 0)], op_t[cseg])
+        v_k = np.flatnonzero(viol)
+        j = np.searchsorted(v_k, np.where(has, last_k + 1, seg_lo[:-1][cseg]))
+        j_c = np.minimum(j, max(v_k.size - 1, 0))
+        ok = (j < v_k.size) & (v_k[j_c] < seg_lo[1:][cseg]) if v_k.size else np.zeros(len(j), bool)
+        close = np.where(ok, pos_v[v_k[j_c]] if v_k.size else 0, _NONE)
+        closed: list[_Cycle] = []
+        for c, cp, lt in zip(cycles, close.tolist(), last_t.tolist(), strict=True):
+            c.t_ref = lt  # the gap is measured from the cycle's latest frame
+            if cp != _NONE:
+                c.close_pos = cp
+                closed.append(c)
             else:
-                pos_s, t_s = pos, t
-                r_loc = row_idx[sel]
-                t_loc = t_idx[t_sensor == s] if t_idx.size else t_idx
-            if not len(pos_s):  # nothing on its bus in this push: its cycle stays open
-                if op is not None:
-                    self._open[s] = op
-                continue
-            # Time of the sensor's latest object frame before each frame of the batch.
-            mine = np.zeros(len(pos_s), bool)
-            mine[r_loc] = True
-            mine[t_loc] = True
-            idx = np.where(mine, np.arange(len(pos_s)), -1)
-            prev_idx = np.concatenate([[-1], np.maximum.accumulate(idx)[:-1]])
-            has_prev = (prev_idx >= 0) | (op is not None)
-            prev_t = np.where(prev_idx >= 0, t_s[np.maximum(prev_idx, 0)], op.t_ref if op else 0.0)
-            viol = has_prev & (np.abs(t_s - prev_t) > gap)
-            nviol = np.cumsum(viol)
-            # An object frame opens a new cycle if there is no open one or a frame since the
-            # sensor's previous one broke the gap (nviol grew).
-            prev_n = np.concatenate([[0], nviol])[np.maximum(prev_idx, -1) + 1]
-            prev_n = np.where(prev_idx >= 0, prev_n, 0)
-            new_all = mine & ((~has_prev) | (nviol > prev_n))
-            cycles = [op] if op else []
-            for i in np.flatnonzero(new_all).tolist():
-                ti = float(t_s[i])
-                cycles.append(_Cycle(int(pos_s[i]), int(s), ti, -1, -1, ti, gap))
-            # The cycle of each of the sensor's frames of the batch.
-            cyc = np.cumsum(new_all) - 1 + (1 if op else 0)
-            keys = np.array([c.key for c in cycles], np.int64)
-            rows.key[sel] = keys[cyc[r_loc]]
-            # Each cycle's last frame; it closes at the first gap-breaking frame after it.
-            last_pos = np.full(len(cycles), -1, np.int64)  # -1: before this batch
-            m_idx = np.flatnonzero(mine)
-            if m_idx.size:  # cycles grow with the frame index: each one's last frame
-                cm = cyc[m_idx]
-                ends = np.append(np.flatnonzero(cm[1:] != cm[:-1]), cm.size - 1)
-                last_pos[cm[ends]] = pos_s[m_idx[ends]]
-            last_t = np.full(len(cycles), np.nan)
-            if op:
-                last_t[0] = op.t_ref
-            has = last_pos >= 0
-            last_t[has] = t[last_pos[has] - pos[0]]
-            vpos = pos_s[viol]
-            j = np.searchsorted(vpos, np.maximum(last_pos, pos[0] - 1), side="right")
-            close = np.full(len(cycles), _NONE, np.int64)
-            ok = j < len(vpos)
-            close[ok] = vpos[j[ok]]
-            for c, cp, lt in zip(cycles, close.tolist(), last_t.tolist(), strict=True):
-                c.t_ref = lt  # the gap is measured from the cycle's latest frame
-                if cp != _NONE:
-                    c.close_pos = cp
-                    closed.append(c)
-                else:
-                    self._open[s] = c
+                self._open[c.sensor] = c
         return closed, rows
 
     # --- emission -------------------------------------------------------------------------
