@@ -131,3 +131,47 @@ def test_a_block_of_plain_lines_only(tmp_path, monkeypatch):
     _assert_same(fast, ref)
     assert s1 == s2 == [] and sum(len(b) for b in ref) == 200
     assert set(ref[0].channels) == {"7", "can0", "vcan12"} and ref[0].width == 64
+
+
+def test_rows_widen_at_a_late_can_fd_frame(tmp_path, monkeypatch):
+    # Classic frames fill rows of 8 bytes; a block's first CAN FD frame, here its last
+    # line, has the block parsed again with rows of 64, and the frames are those the numpy
+    # path gives. A log of two blocks, the first classic only: the batches widen once.
+    classic = [
+        f"(1715695203.{i:06d}) can{i % 2} {i % 0x7FF:03X}#{i % 256:02X}11" for i in range(300)
+    ]
+    fd_line = "(1715695204.000000) can1 60A##1" + "AB" * 12
+    block = ("\n".join(classic) + "\n").encode()
+    narrow = candump_c.parse_block(block)
+    if narrow is None:
+        pytest.skip("the compiled path is not built")
+    assert narrow.data.shape == (300, 8) and narrow.ok.all()
+    wide = candump_c.parse_block(block + fd_line.encode() + b"\n")
+    assert wide.data.shape == (301, 64) and wide.ok.all()
+    assert np.array_equal(wide.data[:300, :8], narrow.data) and not wide.data[:300, 8:].any()
+    assert wide.nbytes[-1] == 12 and wide.data[-1, :12].tolist() == [0xAB] * 12
+    path = tmp_path / "radar.log"
+    path.write_text("\n".join(classic * 120 + [fd_line, *classic]) + "\n")
+    assert path.stat().st_size > 1 << 20  # canlog reads blocks of 1 MiB: two of them
+    fast, s1 = _read(path, True, monkeypatch)
+    ref, s2 = _read(path, False, monkeypatch)
+    _assert_same(fast, ref)
+    assert s1 == s2 == [] and {b.width for b in ref} == {8, 64}
+
+
+def test_a_block_of_short_lines_is_counted(tmp_path, monkeypatch):
+    # More lines than the rows allocated for the block's bytes (blank ones, a short frame
+    # line): the lines are counted and the block parsed again, to the same frames.
+    lines = ["", "(1) a 001#", "", "(1.5) b 7FF#00"] * 50 + ["(2.000000) can0 60A#0011"]
+    block = ("\n".join(lines) + "\n").encode()
+    assert len(lines) > len(block) // candump_c.BYTES_PER_LINE_GUESS + 1
+    parsed = candump_c.parse_block(block)
+    if parsed is None:
+        pytest.skip("the compiled path is not built")
+    assert len(parsed.starts) == len(lines) and int(parsed.ok.sum()) == 101
+    path = tmp_path / "radar.log"
+    path.write_bytes(block)
+    fast, s1 = _read(path, True, monkeypatch)
+    ref, s2 = _read(path, False, monkeypatch)
+    _assert_same(fast, ref)
+    assert s1 == s2 and sum(len(b) for b in ref) == 101

@@ -41,47 +41,62 @@ static int fd_length_ok(int64_t nb)
            nb == 64;
 }
 
-static inline int hexval(unsigned char c)
-{
-    if (c >= '0' && c <= '9')
-        return c - '0';
-    if (c >= 'a' && c <= 'f')
-        return c - 'a' + 10;
-    if (c >= 'A' && c <= 'F')
-        return c - 'A' + 10;
-    return -1;
-}
+/* A hex digit's value, -1 for any other byte: a table, since a 64-slot radar's log is
+ * mostly hex digits. */
+static const int8_t HEX[256] = {
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+     0,  1,  2,  3,  4,  5,  6,  7,  8,  9, -1, -1, -1, -1, -1, -1,
+    -1, 10, 11, 12, 13, 14, 15, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, 10, 11, 12, 13, 14, 15, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+    -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+};
+
+static inline int hexval(unsigned char c) { return HEX[c]; }
 
 /* One line [p, e) (no newline). Returns 1 and fills the outputs if it is of the plain form. */
-static int parse_line(const unsigned char *p, const unsigned char *e, double *t, uint32_t *id,
-                      uint8_t *nbytes, uint8_t *fd, uint8_t *data, int64_t *name_lo,
-                      int64_t *name_len)
+static int parse_line(const unsigned char *p, const unsigned char *e, int64_t width, double *t,
+                      uint32_t *id, uint8_t *nbytes, uint8_t *fd, uint8_t *data,
+                      int64_t *name_lo, int64_t *name_len)
 {
     const unsigned char *q = p;
     if (q >= e || *q != '(' || e - p > MAX_PLAIN_LINE)
         return 0;
     q++;
+    /* The integer's digits, then a dot and the fraction's: two loops, the dot is not looked
+     * for at every digit (the timestamps were a third of the parse). */
     int64_t mant = 0;
-    int ndig = 0, frac = -1, ts_len = 0;
-    while (q < e && *q != ')') {
-        if (*q == '.') {
-            if (frac >= 0)
-                return 0;
-            frac = 0;
-        } else if (*q >= '0' && *q <= '9') {
+    int ndig = 0, frac = -1;
+    while (q < e && (unsigned)(*q - '0') <= 9) {
+        if (++ndig > 18)
+            return 0;
+        mant = mant * 10 + (*q - '0');
+        q++;
+    }
+    const int int_dig = ndig;
+    if (q < e && *q == '.') {
+        q++;
+        frac = 0;
+        while (q < e && (unsigned)(*q - '0') <= 9) {
             if (++ndig > 18)
                 return 0;
             mant = mant * 10 + (*q - '0');
-            if (frac >= 0)
-                frac++;
-        } else {
-            return 0;
+            frac++;
+            q++;
         }
-        ts_len++;
-        q++;
     }
     /* ")" then one space; the dot neither first nor last; at least one digit */
-    if (q >= e || ts_len < 1 || ndig < 1 || frac == 0 || (frac > 0 && ndig == frac))
+    if (q >= e || *q != ')' || ndig < 1 || frac == 0 || (frac > 0 && int_dig == 0))
         return 0;
     if (mant >= ((int64_t)1 << 53))
         return 0;
@@ -133,6 +148,8 @@ static int parse_line(const unsigned char *p, const unsigned char *e, double *t,
     int64_t nb = data_len / 2;
     if (is_fd ? !fd_length_ok(nb) : nb > 8)
         return 0;
+    if (nb > width)
+        return -1; /* a plain line, wider than the rows: the caller's to widen */
     for (int64_t k = 0; k < nb; k++) {
         int hi = hexval(q[2 * k]), lo = hexval(q[2 * k + 1]);
         if (hi < 0 || lo < 0)
@@ -149,18 +166,21 @@ static int parse_line(const unsigned char *p, const unsigned char *e, double *t,
 /*
  * The lines of block[0, n) (whole lines, each ending in '\n'), at most max_lines of them.
  * Per line: starts/ends (the newline's offset), ok, and where ok: t, id, nbytes, fd, the
- * payload in data (64 bytes a row, zero past nbytes) and name, an index into the names met
- * (name_lo/name_len of its first line in the block; a line whose name would be the 65th
- * distinct one is left to the other parsers). Returns the number of lines, or -1 if there
- * were more than max_lines.
+ * payload in data (width bytes a row, 8 or 64, zero past nbytes) and name, an index into
+ * the names met (name_lo/name_len of its first line in the block; a line whose name would
+ * be the 65th distinct one is left to the other parsers). Returns the number of lines, -1
+ * if there were more than max_lines, or -2 at the first plain line of more than width
+ * bytes (the caller parses the block again with 64: classic logs fill rows of 8 only).
  */
 int64_t parkagent_candump_block(const unsigned char *block, int64_t n, int64_t max_lines,
-                                int64_t *starts, int64_t *ends, uint8_t *ok, double *t,
+                                int64_t width, int64_t *starts, int64_t *ends, uint8_t *ok,
+                                double *t,
                                 uint32_t *id, uint8_t *nbytes, uint8_t *fd, uint8_t *data,
                                 int16_t *name, int64_t *name_lo, int64_t *name_len,
                                 int64_t *n_names)
 {
     int64_t lines = 0, k_names = 0;
+    int16_t last = -1; /* the name of the last line taken */
     const unsigned char *p = block, *end = block + n;
     while (p < end) {
         const unsigned char *nl = memchr(p, '\n', (size_t)(end - p));
@@ -173,12 +193,19 @@ int64_t parkagent_candump_block(const unsigned char *block, int64_t n, int64_t m
         ends[i] = nl - block;
         ok[i] = 0;
         int64_t lo = 0, len = 0;
-        uint8_t *row = data + 64 * i;
-        memset(row, 0, 64);
-        if (parse_line(p, nl, t + i, id + i, nbytes + i, fd + i, row, &lo, &len)) {
+        uint8_t *row = data + width * i;
+        memset(row, 0, (size_t)width);
+        int got = parse_line(p, nl, width, t + i, id + i, nbytes + i, fd + i, row, &lo, &len);
+        if (got < 0)
+            return -2;
+        if (got) {
             const unsigned char *nm = p + lo;
             int16_t found = -1;
-            for (int64_t j = 0; j < k_names; j++) {
+            /* the line before's name first: a bus's frames come in runs */
+            if (last >= 0 && name_len[last] == len &&
+                memcmp(block + name_lo[last], nm, (size_t)len) == 0)
+                found = last;
+            for (int64_t j = 0; found < 0 && j < k_names; j++) {
                 if (name_len[j] == len && memcmp(block + name_lo[j], nm, (size_t)len) == 0) {
                     found = (int16_t)j;
                     break;
@@ -190,6 +217,7 @@ int64_t parkagent_candump_block(const unsigned char *block, int64_t n, int64_t m
                 found = (int16_t)k_names++;
             }
             if (found >= 0) {
+                last = found;
                 name[i] = found;
                 ok[i] = 1;
             }
