@@ -133,6 +133,21 @@ def test_a_catalog_survives_json_exactly():
     assert {f.scale for m in cat.messages for f in m.fields} > {1.0, 0.0625, 0.5}
 
 
+def test_signals_written_alike_share_one_bitfield():
+    cat = catalog_from_database(load_dbc(OPENDBC / "ESR.dbc"))
+    doc = dbc_cache.dbc_catalog.catalog_to_json(cat)
+    again = catalog_from_json(json.loads(json.dumps(doc)))
+    assert again == cat
+    t1, t2 = (again.by_name[f"Target{i}"] for i in (1, 2))
+    assert t1.fields and all(a is b for a, b in zip(t1.fields, t2.fields, strict=True))
+    assert len({id(f) for m in again.messages for f in m.fields}) < 200  # of 868
+    # Only what is written alike: -0.0 and 0.0 (equal as numbers) stay two fields.
+    sig = doc[0][5][0]
+    neg = [[*m[:5], [[*sig[:6], -0.0, *sig[7:]], [*sig[:6], 0.0, *sig[7:]]]] for m in doc[:1]]
+    a, b = catalog_from_json(neg).messages[0].fields
+    assert a == b and a is not b and str(a.offset) == "-0.0"
+
+
 def test_a_changed_dbc_misses_the_cache(tmp_path, cache_home):
     dbc = tmp_path / "radar.dbc"
     text = default_dbc_path().read_bytes()

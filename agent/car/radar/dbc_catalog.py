@@ -112,10 +112,14 @@ def catalog_from_json(data: object) -> DbcCatalog:
     damaged or foreign file must not become a wrong decoder)."""
     if not isinstance(data, list):
         raise ValueError("not a list of messages")
-    return DbcCatalog(tuple(_message(m) for m in data))
+    # Signals written alike (the ESR's Target1..Target64 each have the same eleven) become
+    # one BitField: a frozen value, so nothing can tell, but building and checking each once
+    # and comparing layouts by identity was most of a 64-slot radar's start.
+    same: dict[str, BitField] = {}
+    return DbcCatalog(tuple(_message(m, same) for m in data))
 
 
-def _message(m: object) -> DbcMessage:
+def _message(m: object, same: dict[str, BitField]) -> DbcMessage:
     if not (isinstance(m, list) and len(m) == 6):
         raise ValueError("a message is not [name, id, extended, length, error, signals]")
     name, frame_id, extended, length, error, fields = m
@@ -130,7 +134,19 @@ def _message(m: object) -> DbcMessage:
         and isinstance(fields, list)
     ):
         raise ValueError(f"a malformed message: {m!r:.80}")
-    return DbcMessage(name, frame_id, extended, length, tuple(_field(f) for f in fields), error)
+    return DbcMessage(
+        name, frame_id, extended, length, tuple(_shared(f, same) for f in fields), error
+    )
+
+
+def _shared(f: object, same: dict[str, BitField]) -> BitField:
+    """The BitField of ``f``, the one made before for a signal written the same way (its
+    repr: -0.0 and 0.0, 1 and 1.0 stay apart)."""
+    key = repr(f)
+    got = same.get(key)
+    if got is None:
+        got = same[key] = _field(f)
+    return got
 
 
 def _field(f: object) -> BitField:
