@@ -501,44 +501,51 @@ def _dense_latency(cfg: BenchConfig, settings: ChildSettings, rep: Report, row) 
 
 def section_radars(cfg: BenchConfig, settings: ChildSettings, rep: Report) -> None:
     scene = "pilot" if cfg.quick else "lot"
+    rounds = 1 if cfg.quick else radars.ROUNDS
     rep.line()
     rep.line(
         f"(f) Other radars: the '{scene}' trip (seed 1) in each radar's format, replayed "
         "(CPU time of a child on one core, reading the log and the DBC included; the formats "
-        "take turns, best of 3 each)"
+        f"take turns, {rounds} rounds: the median time, and the median of the rounds' ratios "
+        "to the object list)"
     )
     rep.line(
         f"    {'format':<30} {'frames':>9} {'detections':>11}  {'replay':>17}  "
         f"{'vs object list':>14}  {'stalls':>7}"
     )
-    # The formats take turns, a child each, and each keeps its best run: a shared machine's
-    # load drifts over a minute, and one format's runs all in a row would carry the drift
-    # into the ratio.
+    # The formats take turns, a child each, and each run is compared with the object list's
+    # of its own round: a shared machine's load drifts over a minute, and one format's runs
+    # all in a row would carry the drift into the ratio; the median leaves out a round that
+    # another process's burst fell on.
     trips = radars.trips(scene, cfg.work_dir)
-    best: dict[str, dict] = {}
-    for _ in range(1 if cfg.quick else 3):
+    runs: dict[str, list[dict]] = {label: [] for label, _ in trips}
+    for _ in range(rounds):
         for label, trip in trips:
-            r = replay_speed.run_ours(trip, settings, repeats=1)
-            if label not in best or r["cpu_s"] < best[label]["cpu_s"]:
-                best[label] = r
-    rows = [(label, best[label]) for label, _ in trips]
-    base = rows[0][1]
-    for label, r in rows:
+            runs[label].append(replay_speed.run_ours(trip, settings, repeats=1))
+    base_label = trips[0][0]
+    base_runs = runs[base_label]
+    med = {label: radars.median_run(rs) for label, rs in runs.items()}
+    ratios = {label: radars.median_ratio(rs, base_runs) for label, rs in runs.items()}
+    base = med[base_label]
+    for label, _ in trips:
+        r, ratio = med[label], ratios[label]
         same = sum(1 for k, v in r["stalls"].items() if base["stalls"].get(k) == v)
-        ratio = r["cpu_s"] / base["cpu_s"] if base["cpu_s"] > 0 else None
         rep.line(
             f"    {label:<30} {r['frames']:>9,} {r['detections']:>11,}  "
             f"{_fmt_s(r['cpu_s']) + ' (' + _fmt_s(r['wall_s']) + ')':>17}  "
             f"{(f'{ratio:.2f}x' if ratio else '-'):>14}  {same:>3}/{len(base['stalls'])}"
         )
     rep.line("    ('stalls': stall states equal to the object list's trip)")
-    slots = dict(rows)[radars.SLOTS_FORMAT]
-    ratio = slots["cpu_s"] / base["cpu_s"]
+    slots, ratio = med[radars.SLOTS_FORMAT], ratios[radars.SLOTS_FORMAT]
+    spread = radars.ratios(runs[radars.SLOTS_FORMAT], base_runs)
     rep.target(
         f"issue 13 item 6: 64 slots a cycle replay within {radars.TARGET_RATIO:g}x the object "
         "list carrying the same detections",
-        ratio <= radars.TARGET_RATIO and slots["detections"] == base["detections"],
-        f"{ratio:.2f}x ({_fmt_s(slots['cpu_s'])} vs {_fmt_s(base['cpu_s'])}, "
+        ratio is not None
+        and ratio <= radars.TARGET_RATIO
+        and slots["detections"] == base["detections"],
+        f"{ratio:.2f}x median of {len(spread)} rounds ({min(spread):.2f}-{max(spread):.2f}x; "
+        f"{_fmt_s(slots['cpu_s'])} vs {_fmt_s(base['cpu_s'])}, "
         f"{slots['detections']} and {base['detections']} detections)",
     )
 
