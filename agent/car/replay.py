@@ -28,6 +28,9 @@ from agent.model.vehicle import VehicleConfig, load_vehicle
 # cold start takes ten minutes): it cannot be placed, and is left out.
 RADAR_FAR_S = 600.0
 R_RADAR_FAR = "radar: frame time far from every GPS fix"
+# Kept off the ends of the span of times that are near some line (where no two lines are
+# further apart than twice RADAR_FAR_S): far more than the rounding of |t - line|.
+NEAR_MARGIN_S = 1.0
 
 
 @dataclass
@@ -144,6 +147,7 @@ def trip_events(
     # Receive order: a line stamped before the one ahead of it arrived with that one.
     at = np.fmax.accumulate(np.where(np.isnan(stamped), -np.inf, stamped)) if lines else stamped
     key = np.sort(stamped[np.isfinite(stamped)])
+    near = _near_span(key)
     i = 0  # the next line to hand over
 
     def lines_until(t: float) -> Iterator[Event]:
@@ -159,7 +163,7 @@ def trip_events(
     for batch in batches:
         n_read = len(batch)
         if key.size:
-            batch = _near_the_gps(batch, key, skips)
+            batch = _near_the_gps(batch, key, skips, near)
         if len(batch):
             t_run = np.maximum.accumulate(batch.t)
             # Where each line waiting falls among the frames: it goes before the first
@@ -183,11 +187,26 @@ def trip_events(
     yield from lines_until(np.inf)
 
 
-def _near_the_gps(batch: FrameBatch, key: np.ndarray, skips: SkipCounter) -> FrameBatch:
+def _near_span(key: np.ndarray) -> tuple[float, float] | None:
+    """(lo, hi): every time within it is within RADAR_FAR_S of some line of ``key``
+    (sorted), when the lines leave no wider gap than twice that; None otherwise."""
+    if key.size == 0 or (key.size > 1 and np.diff(key).max() >= 2 * RADAR_FAR_S - NEAR_MARGIN_S):
+        return None
+    reach = RADAR_FAR_S - NEAR_MARGIN_S
+    return float(key[0]) - reach, float(key[-1]) + reach
+
+
+def _near_the_gps(
+    batch: FrameBatch, key: np.ndarray, skips: SkipCounter, span: tuple[float, float] | None
+) -> FrameBatch:
     """The frames whose receive time lies within RADAR_FAR_S of some NMEA line's (``key``,
     sorted). A frame far from every line cannot be placed, and in receive order it would
     make the replay hand over every line up to its time at once (a timestamp with an extra
-    digit: all of them), leaving none for the frames after it: counted, left out."""
+    digit: all of them), leaving none for the frames after it: counted, left out. A batch
+    within ``span`` (_near_span) is near as a whole: two reductions instead of a search
+    per frame (a 64-slot radar's log has eight times the frames)."""
+    if span is not None and span[0] <= float(batch.t.min()) and float(batch.t.max()) <= span[1]:
+        return batch  # (a nan time fails the test: the search below counts it)
     i = np.searchsorted(key, batch.t)
     lo = key[np.clip(i - 1, 0, key.size - 1)]
     hi = key[np.clip(i, 0, key.size - 1)]
