@@ -1,11 +1,12 @@
-"""agent.car.detect.clustering.persistent against a brute-force neighbour count."""
+"""agent.car.detect.clustering: persistent against a brute-force neighbour count; the
+mean-shift seeds of cells; one side clustered from cell seeds as from every point."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agent.car.detect.clustering import persistent
+from agent.car.detect.clustering import cell_seeds, cluster_side, persistent
 from agent.car.detect.params import ClusterParams
 
 
@@ -77,3 +78,46 @@ def test_the_points_a_car_gives_follow_the_doppler_speed_not_the_fixes_wander():
     assert a > 0 and abs(b - a) < 1e-9 * a
     no_speed = dataclasses.replace(noisy, speed_mps=np.full(len(p), np.nan))
     assert expected_points_per_car(seg.points, no_speed, veh, 1, 1.8, 2.5) < 0.8 * a
+
+
+def test_cell_seeds_are_the_means_of_the_occupied_cells():
+    rng = np.random.default_rng(4)
+    xy = np.concatenate([rng.uniform(0, 3, (200, 2)), [[10.05, 10.05]]]) + [500_000.0, 4.6e6]
+    cell = 0.5
+    seeds = cell_seeds(xy, cell)
+    idx = np.floor((xy - xy.min(axis=0)) / cell).astype(int)
+    cells = {tuple(c) for c in idx}
+    assert len(seeds) == len(cells)  # one seed an occupied cell
+    want = sorted(tuple(np.round(xy[(idx == c).all(axis=1)].mean(axis=0), 6)) for c in cells)
+    got = sorted(tuple(np.round(s, 6)) for s in seeds)
+    assert got == want
+    assert any(np.allclose(s, [500_010.05, 4.6e6 + 10.05]) for s in seeds)  # a lone point
+    assert cell_seeds(np.empty((0, 2)), cell).shape == (0, 2)
+
+
+def test_a_row_clusters_from_cell_seeds_as_from_every_point():
+    """One side of a lot row (7 cars in 12 stalls, alone or in pairs, 60 returns each at
+    the faces, a pole in a free stall): the same clusters from a seed a 0.5 m cell as from
+    every return. (Along a long unbroken run of cars a flat kernel's density is a plateau
+    and where its modes settle depends on the seeds; the split at voids and the gaps'
+    SVMs decide there, see test_occupancy's seeding test.)"""
+    rng = np.random.default_rng(5)
+    stalls = np.flatnonzero([1, 0, 1, 1, 0, 1, 0, 1, 1, 0, 0, 1])
+    pts = [
+        np.column_stack([k * 2.6 + rng.uniform(-0.9, 0.9, 60), 3.0 + rng.exponential(0.3, 60)])
+        for k in stalls
+    ]
+    free = 10
+    pts.append([free * 2.6, 3.2] + rng.normal(0, 0.1, (12, 2)))
+    xy = np.concatenate(pts) + rng.normal(0, 0.12, (stalls.size * 60 + 12, 2))
+    args = (xy, 2.0, 8, xy[:, 0], 0.5, 0.8, 0.3, 0.8)
+    every = cluster_side(*args)
+    cells = cluster_side(*args, seed_cell_m=0.5)
+    assert len(every[1]) >= 4  # the row has cars to find
+    # the same partition and the same centres (their numbering follows the modes' order)
+    assert ((cells[0] >= 0) == (every[0] >= 0)).all()
+    pairs = {(a, b) for a, b in zip(cells[0], every[0], strict=True)}
+    assert len(pairs) == len(set(cells[0])) == len(set(every[0]))
+    o_c, o_e = np.lexsort(cells[1].T), np.lexsort(every[1].T)
+    assert np.allclose(cells[1][o_c], every[1][o_e])
+    assert (cells[2][o_c] == every[2][o_e]).all()

@@ -15,6 +15,7 @@ from sklearn.cluster import MeanShift
 from sklearn.metrics import adjusted_rand_score
 
 from agent.car.detect import kernels, meanshift
+from agent.car.detect.clustering import cell_seeds
 from agent.car.detect.meanshift import mean_shift
 
 UTM = np.array([277_500.0, 4_685_000.0])  # Ann Arbor, zone 17N: large coordinates
@@ -162,6 +163,37 @@ def test_bad_input_is_refused():
         mean_shift(np.zeros((3, 2)), 0.0)
     with pytest.raises(ValueError):
         mean_shift(np.array([[0.0, np.nan]]), 1.0)
+    with pytest.raises(ValueError, match="seeds"):
+        mean_shift(np.zeros((3, 2)), 1.0, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="seeds"):
+        mean_shift(np.zeros((3, 2)), 1.0, np.array([[np.inf, 0.0]]))
+    with pytest.raises(ValueError, match="no sample within"):  # as sklearn refuses it
+        mean_shift(np.zeros((3, 2)), 1.0, np.array([[50.0, 50.0]]))
+
+
+@pytest.mark.parametrize(
+    "kind, n, h", [("blobs", 250, 2.5), ("rows", 500, 2.0), ("rows", 400, 4.5)]
+)
+def test_given_seeds_match_sklearn(kind, n, h):
+    """Seeded at given points (the detector's cell seeds, and a seed far off the cloud that
+    sees no sample) as sklearn's MeanShift(seeds=...)."""
+    rng = np.random.default_rng(n + 7)
+    if kind == "blobs":
+        c = rng.uniform(0, 30, (6, 2))
+        X = c[rng.integers(0, 6, n)] + rng.normal(0, 1.0, (n, 2))
+    else:
+        X = rows_of_cars(n, rng)
+    X = X + UTM
+    seeds = np.concatenate([cell_seeds(X, h / 4), X.max(axis=0, keepdims=True) + 10 * h])
+    assert len(seeds) < n  # fewer seeds than points, or the test tests nothing new
+    labels, centres = mean_shift(X, h, seeds)
+    ref = MeanShift(bandwidth=h, seeds=seeds, cluster_all=True).fit(X)
+    assert_same(labels, centres, ref.labels_, ref.cluster_centers_)
+    # and they are not the every-point clustering by construction: fewer seeds, fewer
+    # trajectories, yet the modes of a row of cars are the same
+    every_labels, every_centres = mean_shift(X, h)
+    if kind == "rows":
+        assert adjusted_rand_score(every_labels, labels) > 0.95
 
 
 def dense_slow_pass_row(n: int, rng: np.random.Generator) -> np.ndarray:

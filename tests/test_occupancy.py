@@ -308,3 +308,26 @@ def test_what_stands_on_the_islands_past_a_rows_ends_is_no_car(bias, seed):
         seg, VEHICLE, m, DetectParams(registration=RegistrationParams(max_depth_m=0.0))
     )
     assert abs(naive.diagnostics["registration"]["shift_along_m"] - bias) > 2.0
+
+
+@pytest.mark.parametrize("speed", [1.5, 4.0])
+def test_cell_seeds_judge_as_every_point_seeds(speed):
+    """Mean-shift seeded a cell of a quarter bandwidth judges the stalls as seeded at every
+    point (scikit-learn's default), on a lot row with long runs of cars (where the flat
+    kernel's modes settle where the seeds lead them) and a parallel row."""
+    rows, _ = lot_and_street()
+    m, truth = stall_map(rows)
+    seg = synth_segment(rows, 0.0, 75.0, speed_mps=speed, seed=3, poles=[(30.0, -2.5)])
+    every = dataclasses.replace(
+        DetectParams(),
+        clustering=dataclasses.replace(DetectParams().clustering, seed_cell_fraction=0.0),
+    )
+    a = detect_segment(seg, VEHICLE, m)
+    b = detect_segment(seg, VEHICLE, m, every)
+    assert len(a.stalls) == len(truth) and len(a.clusters) > 10
+    assert [s.occupied for s in a.stalls] == [s.occupied for s in b.stalls]
+    assert (
+        max(abs(s.p_occupied - t.p_occupied) for s, t in zip(a.stalls, b.stalls, strict=True))
+        < 0.05
+    )
+    assert errors(a, truth)[:2] == errors(b, truth)[:2]

@@ -92,6 +92,26 @@ def split_at_voids(labels: np.ndarray, along: np.ndarray, min_void_m: float) -> 
     return out
 
 
+def cell_seeds(xy: np.ndarray, cell_m: float) -> np.ndarray:
+    """Mean-shift's seeds: the mean of the points in each occupied square cell of side
+    ``cell_m`` (k, 2), in the cells' order.
+
+    A slow pass along a dense row puts hundreds of returns on one car, and seeded at every
+    one of them mean-shift climbs from each: within a few iterations they all see the same
+    points and merge, but the first iterations cost one disc a point. Seeds a fraction of
+    the bandwidth apart climb to the same modes (their discs overlap by most of their
+    area), and a cell's mean lies among its points, so a small object gets its own seed."""
+    if xy.shape[0] == 0:
+        return np.empty((0, 2))
+    cell = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+    _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    x = np.bincount(inv, weights=xy[:, 0]) / count
+    y = np.bincount(inv, weights=xy[:, 1]) / count
+    return np.column_stack([x, y])
+
+
 def cluster_side(
     xy: np.ndarray,
     bandwidth: float,
@@ -101,6 +121,7 @@ def cluster_side(
     min_void_m: float = 0.0,
     noise_sd_m: float = 0.0,
     min_face_m: float = 0.0,
+    seed_cell_m: float = 0.0,
     mean_shift=mean_shift,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Mean-shift of one side's points, clusters split at voids along the row.
@@ -118,12 +139,16 @@ def cluster_side(
     top of that. The face is that of a uniform one with the cluster's noise-free spread
     (its 10-90 percentile spread as a standard deviation, so that a few stray points do
     not widen it). The pieces a split leaves are parts of one object, each judged by the
-    plain extent only. Centres are the mean of each kept cluster's points. ``mean_shift``:
-    the flat-kernel mean-shift to run, (xy, bandwidth) -> (labels, centres)."""
+    plain extent only. Centres are the mean of each kept cluster's points. Mean-shift is
+    seeded at the cells of ``seed_cell_m`` (``cell_seeds``), or at every point where that
+    is 0. ``mean_shift``: the flat-kernel mean-shift to run, (xy, bandwidth, seeds) ->
+    (labels, centres)."""
     if xy.shape[0] == 0:
         return np.empty(0, int), np.empty((0, 2)), np.empty(0, int), 0
     origin = xy.mean(axis=0)
-    labels, _ = mean_shift(xy - origin, bandwidth)
+    local = xy - origin
+    seeds = cell_seeds(local, seed_cell_m) if seed_cell_m > 0 else None
+    labels, _ = mean_shift(local, bandwidth, seeds)
     spot = np.zeros(labels.size, dtype=bool)
     if along is not None and min_face_m > 0:
         members = groups(labels, int(labels.max()) + 1)

@@ -52,9 +52,10 @@ class SegmentResult:
     diagnostics: dict = field(default_factory=dict)
 
 
-# mean_shift(xy, bandwidth) -> (labels, centres): agent.car.detect.meanshift.mean_shift's
-# signature, injectable so that a baseline can run another implementation.
-MeanShift = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
+# mean_shift(xy, bandwidth, seeds) -> (labels, centres): agent.car.detect.meanshift.mean_shift's
+# signature (seeds None: one at every point), injectable so that a baseline can run another
+# implementation.
+MeanShift = Callable[[np.ndarray, float, np.ndarray | None], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)

@@ -3,10 +3,11 @@
 What scikit-learn's ``MeanShift(bandwidth=h, bin_seeding=False, cluster_all=True)`` does
 (sklearn/cluster/_mean_shift.py, 1.4-1.9):
 
-1. A seed starts at every sample. Each seed repeatedly moves to the mean of the samples
-   within distance ``h`` of it (a tree radius query, ``squared distance <= h**2``), and stops
-   once a move was ``<= 1e-3 * h`` or after ``max_iter`` (300) moves. Its result is the last
-   mean and its *intensity*, the number of samples that mean was taken over.
+1. A seed starts at every sample (or where the caller's ``seeds`` are). Each seed
+   repeatedly moves to the mean of the samples within distance ``h`` of it (a tree radius
+   query, ``squared distance <= h**2``), and stops once a move was ``<= 1e-3 * h`` or
+   after ``max_iter`` (300) moves. Its result is the last mean and its *intensity*, the
+   number of samples that mean was taken over.
 2. Results are kept in a dict keyed by the exact centre, sorted by (intensity, centre)
    descending, and walked in that order: a centre within ``h`` of one already kept is
    dropped (near-duplicate suppression).
@@ -292,13 +293,13 @@ class _DiscIndex:
 
 
 def mean_shift(
-    X: np.ndarray, bandwidth: float, max_iter: int = 300
+    X: np.ndarray, bandwidth: float, seeds: np.ndarray | None = None, max_iter: int = 300
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Flat-kernel mean-shift of 2-D points, seeded at every point.
+    """Flat-kernel mean-shift of 2-D points, seeded at every point or at ``seeds`` (k, 2).
 
     Returns ``(labels (n,), centers (k, 2))``: the clustering of
-    ``sklearn.cluster.MeanShift(bandwidth=bandwidth, bin_seeding=False, cluster_all=True,
-    max_iter=max_iter)``, centres in its order (by intensity, descending).
+    ``sklearn.cluster.MeanShift(bandwidth=bandwidth, seeds=seeds, bin_seeding=False,
+    cluster_all=True, max_iter=max_iter)``, centres in its order (by intensity, descending).
     """
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != 2:
@@ -326,11 +327,19 @@ def mean_shift(
     corner = R.min(axis=0)
     P = R - corner
     index = _DiscIndex(P, h)
+    start = P
+    if seeds is not None:
+        seeds = np.asarray(seeds, dtype=np.float64)
+        if seeds.ndim != 2 or seeds.shape[1] != 2 or not np.isfinite(seeds).all():
+            raise ValueError(f"seeds must be finite and of shape (k, 2), not {seeds.shape}")
+        start = (seeds - mid) @ Q - corner  # the samples' local frame
 
-    found = _climb(P, index, h, max_iter, merge_across=True)
+    found = _climb(start, index, h, max_iter, merge_across=True)
     if found is None:  # a trajectory ran long: redo it plainly (see _climb)
-        found = _climb(P, index, h, max_iter, merge_across=False)
+        found = _climb(start, index, h, max_iter, merge_across=False)
     centers, intensity = found
+    if centers.shape[0] == 0:  # as sklearn: seeds none of whose discs holds a sample
+        raise ValueError(f"no sample within bandwidth={h} of any seed")
     # sklearn's dict: one entry per distinct centre.
     o = np.lexsort((centers[:, 1], centers[:, 0]))
     centers, intensity = centers[o], intensity[o]
@@ -369,9 +378,10 @@ def _merge_sorted(a: np.ndarray, b: np.ndarray, at: np.ndarray) -> np.ndarray:
 
 
 def _climb(
-    P: np.ndarray, index: _DiscIndex, h: float, max_iter: int, merge_across: bool
+    start: np.ndarray, index: _DiscIndex, h: float, max_iter: int, merge_across: bool
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Moves every seed to convergence; returns every (centre, intensity) reached.
+    """Moves every seed (``start``) to convergence; returns every (centre, intensity)
+    reached.
 
     Seeds merge when they see the same sample set: in the same iteration (they land on
     the same mean), and - with ``merge_across`` - with a set some seed saw in an earlier
@@ -386,7 +396,7 @@ def _climb(
     """
     stop_thresh = 1e-3 * h  # sklearn: stop once a move is <= 1e-3 * bandwidth
     seen = np.empty(0, np.uint64)  # sorted keys of sets that some seed moved on from
-    pos = P  # (seeds at identical samples see the same set: merged after the first move)
+    pos = start  # (seeds at one place see the same set: merged after the first move)
     found_c: list[np.ndarray] = []
     found_n: list[np.ndarray] = []
     last_drop = 0

@@ -96,6 +96,9 @@ class ClusterParams:
     # than min_void_m) is free kerb even inside a mean-shift cluster: it is split there.
     min_void_m: float = 0.5
     void_spacings: float = 8.0
+    # Mean-shift's seeds: one at the mean of each square cell of the bandwidth over this,
+    # not one at every point (0): seeds that close climb to the same mode (docs/results.md).
+    seed_cell_fraction: float = 4.0
 
     def bandwidth(self, kind: str) -> float:
         return _by_kind(

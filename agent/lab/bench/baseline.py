@@ -276,11 +276,12 @@ class SklearnMeanShift:
     def __init__(self):
         self.calls = 0
 
-    def __call__(self, X: np.ndarray, bandwidth: float):
+    def __call__(self, X: np.ndarray, bandwidth: float, seeds: np.ndarray | None = None):
         from sklearn.cluster import MeanShift
 
         self.calls += 1
-        ms = MeanShift(bandwidth=bandwidth, bin_seeding=False, cluster_all=True).fit(X)
+        ms = MeanShift(bandwidth=bandwidth, seeds=seeds, bin_seeding=False, cluster_all=True)
+        ms.fit(X)
         return ms.labels_, ms.cluster_centers_
 
 
