@@ -16,6 +16,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import fusion_msgs
 import pytest
 
 from agent.model.auth import add_key, sign
@@ -114,21 +115,8 @@ def wait_for(info, pred, timeout=10.0) -> dict:
 
 
 def make_msg(vid: str, seq: int, t_end: float) -> dict:
-    return {
-        "schema": "parkagent.occupancy/1",
-        "vehicle_id": vid,
-        "seq": seq,
-        "segment": {
-            "id": f"{vid}-{seq:06d}",
-            "t_start": t_end - 30,
-            "t_end": t_end,
-            "points": 50,
-            "heading_deg": 10.0,
-        },
-        "stalls": [{"id": f"S-{seq % 7 + 1:03d}", "occupied": seq % 2 == 0, "p_occupied": 0.5}],
-        "gaps": [],
-        "clusters": [],
-    }
+    """One report a message, of a stall that changes with seq (fusion_msgs' message)."""
+    return fusion_msgs.make_msg(vid, seq, t_end, stalls={f"S-{seq % 7 + 1:03d}": seq % 2 == 0})
 
 
 def stop(proc, sig=signal.SIGTERM) -> int:

@@ -19,6 +19,9 @@ from agent.car.detect.clustering import cell_seeds
 from agent.car.detect.meanshift import mean_shift
 
 UTM = np.array([277_500.0, 4_685_000.0])  # Ann Arbor, zone 17N: large coordinates
+# The compiled kernel's own tests; test_the_compiled_kernel_is_built fails where it is
+# missing, but under PARKAGENT_KERNELS=numpy (the numpy twin run on purpose).
+needs_c = pytest.mark.skipif(kernels.LIB is None, reason="agent.car.detect._kernels not loaded")
 
 
 def rows_of_cars(n: int, rng: np.random.Generator, pitch: float = 2.6) -> np.ndarray:
@@ -254,6 +257,7 @@ def test_the_compiled_kernel_is_built():
         assert kernels.name() == "c", "agent.car.detect._kernels was not built"
 
 
+@needs_c
 @pytest.mark.parametrize(
     "make, h",
     [
@@ -284,6 +288,7 @@ def test_compiled_disc_sums_are_the_numpy_ones(make, h):
     assert np.array_equal(got[::50, 2:4], inside.astype(float) @ plain.vals[:, 2:4])
 
 
+@needs_c
 def test_compiled_and_numpy_mean_shift_agree(monkeypatch):
     rng = np.random.default_rng(32)
     X = dense_slow_pass_row(12000, rng) + UTM
@@ -294,6 +299,7 @@ def test_compiled_and_numpy_mean_shift_agree(monkeypatch):
     assert centres.shape == ref_centres.shape and np.abs(centres - ref_centres).max() < 1e-9
 
 
+@needs_c
 def test_the_compiled_kernel_reads_nothing_beyond_its_tables():
     """A query off the cloud (never a mean of its samples, but the kernel reads raw
     memory) sees no samples rather than whatever lies past the tables."""
@@ -304,6 +310,7 @@ def test_the_compiled_kernel_reads_nothing_beyond_its_tables():
     assert got[2, 4] == np.sum(np.hypot(P[:, 0] - 5.0, P[:, 1] - 5.0) <= 2.0)
 
 
+@needs_c
 def test_compiled_sums_do_not_depend_on_the_query_order():
     """Many queries are sorted into cell order for the kernel and put back: each row is
     the query's own sums, bit for bit, as if it had been asked alone."""
@@ -353,6 +360,7 @@ def _sums_in_the_kernels_order(ix: meanshift._DiscIndex, cx: float, cy: float) -
     return [(inner[k] + low[k]) + up[k] for k in range(5)]
 
 
+@needs_c
 def test_compiled_sums_are_added_in_the_documented_order():
     """The messages follow the last bit of a mean (tests/test_same_messages.py): the
     kernel's floats are those of its documented order of additions, exactly."""

@@ -8,6 +8,7 @@ passes with turns and the shipped trips' real segments (replay_logs/lot and stre
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,8 @@ def kernel(request, monkeypatch):
     from agent.car.detect import kernels
 
     if request.param == "c":
+        if kernels.LIB is None and os.environ.get("PARKAGENT_KERNELS", "").lower() == "numpy":
+            pytest.skip("PARKAGENT_KERNELS=numpy: the numpy twin only")
         assert kernels.LIB is not None, "agent.car.detect._kernels was not built"
     else:
         monkeypatch.setattr(kernels, "LIB", None)

@@ -237,7 +237,9 @@ class _DiscIndex:
         # where they hold samples; strip numbers shifted by the table's padding.
         j0 = np.floor((cx - self.h - eps) / s).astype(np.int64) + self.pad
         J = j0[:, None] + np.arange(ncol)
-        flat = np.flatnonzero(~self.empty[J])
+        ntab = self.empty.size  # beyond the table (a query off the cloud): no samples
+        inside = (J >= 0) & np.less(J, ntab)
+        flat = np.flatnonzero(inside & ~self.empty[np.clip(J, 0, ntab - 1)])
         qi = flat // ncol  # ascending
         j = J.ravel()[flat]
         u = cx[qi] - (j - self.pad) * s  # the query's x from the strip's left edge

@@ -13,8 +13,9 @@ stage says which run on what, and why there.
 6. filter_rows: what lies off the rows;
 7. persistence: what one car should give per side, and the returns that persist
    (agent.car.detect.clustering);
-8. cluster: flat-kernel mean-shift per side with that side's bandwidth (seeded one a
-   cell, agent.car.detect.clustering.cell_seeds), split at voids, clutter dropped (agent.car.detect.clustering, agent.car.detect.meanshift);
+8. cluster: flat-kernel mean-shift per side with that side's bandwidth, seeded one a
+   cell, split at voids, clutter dropped (agent.car.detect.clustering,
+   agent.car.detect.meanshift);
 9. register: the map onto the clusters' faces, along the row as the bias wandered and
    across it; points and poses moved into the map's frame (agent.car.detect.registration);
 10. margins: linear soft-margin SVMs between clusters adjacent along the row, and the

@@ -135,6 +135,32 @@ class Scene:
 # ---------------------------------------------------------------------------- helpers
 
 
+def _scene(
+    name: str,
+    description: str,
+    proj: UtmProjection,
+    L: Layout,
+    traj: Trajectory,
+    vehicle: VehicleConfig,
+    params: dict,
+    **extra,
+) -> Scene:
+    """The scene of what a builder laid out in ``L`` (its stalls, rows, movers, curbs)."""
+    return Scene(
+        name,
+        description,
+        proj,
+        L.stalls,
+        StaticObjects.from_rows(L.rows),
+        L.movers,
+        L.curbs_array(),
+        traj,
+        vehicle,
+        params,
+        **extra,
+    )
+
+
 def _doc(f) -> str:
     return " ".join((f.__doc__ or "").split())
 
@@ -416,14 +442,11 @@ def build_pilot(opt: SceneOptions) -> Scene:
         passes = _lay_pass(b, 10.0 + n * stall_w, speed, opt, 1)
         b.straight(17.0)
     traj = build_trajectory(b, opt.start_utc, rng, wander_m=opt.wander_m)
-    return Scene(
+    return _scene(
         "pilot",
         _doc(build_pilot),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        [],
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {
@@ -691,14 +714,11 @@ def build_lot(opt: SceneOptions) -> Scene:
                 rng,
             )
         )
-    return Scene(
+    return _scene(
         "lot",
         _doc(build_lot),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {
@@ -840,14 +860,11 @@ def build_angled(opt: SceneOptions) -> Scene:
         lx0 = -5.0 if fwd else x_end + 5.0
         y_walk = float(rng.choice([-1, 1])) * (half - 0.5)
         L.movers.append(_pedestrian(F, lx0, y_walk, fwd, x_end + 10.0, t_a, rng))
-    return Scene(
+    return _scene(
         "angled",
         _doc(build_angled),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {
@@ -1137,14 +1154,11 @@ def build_street(opt: SceneOptions) -> Scene:
         )
     if crossing:
         _crossing_cars(L, F, rng, info, _time_of(traj, s_stop), dwell)
-    return Scene(
+    return _scene(
         "street",
         _doc(build_street),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {
@@ -1246,14 +1260,11 @@ def build_long(opt: SceneOptions) -> Scene:
             t_on = _time_of(traj, s_lap0)
             t_off = _time_of(traj, s_end) - 4.0
             L.movers.append(_leader(traj, True, tau, gap, t_on, t_off, rng))
-    return Scene(
+    return _scene(
         "long",
         _doc(build_long),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {
@@ -1421,14 +1432,11 @@ def build_dense(opt: SceneOptions) -> Scene:
             L.movers.append(
                 _pedestrian(F_a, mid - 30.0 if fwd else mid + 30.0, y_walk, fwd, 60.0, t_a, rng)
             )
-    return Scene(
+    return _scene(
         "dense",
         _doc(build_dense),
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id, own_buses=True),
         {
@@ -1516,14 +1524,11 @@ def scene_from_parts(
     traj = build_trajectory(route(F), opt.start_utc, rng, wander_m=opt.wander_m)
     if movers is not None:
         L.movers.extend(movers(F, traj, rng))
-    scene = Scene(
+    scene = _scene(
         name,
         name,
         proj,
-        L.stalls,
-        StaticObjects.from_rows(L.rows),
-        L.movers,
-        L.curbs_array(),
+        L,
         traj,
         probe_vehicle(opt.vehicle_id),
         {"scene": name},
