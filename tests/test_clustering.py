@@ -97,10 +97,10 @@ def test_cell_seeds_are_the_means_of_the_occupied_cells():
 
 def test_a_row_clusters_from_cell_seeds_as_from_every_point():
     """One side of a lot row (7 cars in 12 stalls, alone or in pairs, 60 returns each at
-    the faces, a pole in a free stall): the same clusters from a seed a 0.5 m cell as from
-    every return. (Along a long unbroken run of cars a flat kernel's density is a plateau
-    and where its modes settle depends on the seeds; the split at voids and the gaps'
-    SVMs decide there, see test_occupancy's seeding test.)"""
+    the faces, a pole in a free stall): the same clusters from a seed a 0.25 m cell (the
+    default for a 2 m bandwidth) as from every return. Along a long unbroken run of cars a
+    flat kernel's density is a plateau and where its modes settle depends on the seeds; the
+    split at voids and the gaps' SVMs decide there (test_occupancy's seeding test)."""
     rng = np.random.default_rng(5)
     stalls = np.flatnonzero([1, 0, 1, 1, 0, 1, 0, 1, 1, 0, 0, 1])
     pts = [
@@ -112,7 +112,7 @@ def test_a_row_clusters_from_cell_seeds_as_from_every_point():
     xy = np.concatenate(pts) + rng.normal(0, 0.12, (stalls.size * 60 + 12, 2))
     args = (xy, 2.0, 8, xy[:, 0], 0.5, 0.8, 0.3, 0.8)
     every = cluster_side(*args)
-    cells = cluster_side(*args, seed_cell_m=0.5)
+    cells = cluster_side(*args, seed_cell_m=0.25)
     assert len(every[1]) >= 4  # the row has cars to find
     # the same partition and the same centres (their numbering follows the modes' order)
     assert ((cells[0] >= 0) == (every[0] >= 0)).all()

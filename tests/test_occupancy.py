@@ -312,8 +312,8 @@ def test_what_stands_on_the_islands_past_a_rows_ends_is_no_car(bias, seed):
 
 @pytest.mark.parametrize("speed", [1.5, 4.0])
 def test_cell_seeds_judge_as_every_point_seeds(speed):
-    """Mean-shift seeded a cell of a quarter bandwidth judges the stalls as seeded at every
-    point (scikit-learn's default), on a lot row with long runs of cars (where the flat
+    """Mean-shift seeded a cell of an eighth of the bandwidth judges the stalls as seeded
+    at every point (scikit-learn's default), on a lot row with long runs of cars (where the flat
     kernel's modes settle where the seeds lead them) and a parallel row."""
     rows, _ = lot_and_street()
     m, truth = stall_map(rows)

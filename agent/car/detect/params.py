@@ -98,7 +98,7 @@ class ClusterParams:
     void_spacings: float = 8.0
     # Mean-shift's seeds: one at the mean of each square cell of the bandwidth over this,
     # not one at every point (0): seeds that close climb to the same mode (docs/results.md).
-    seed_cell_fraction: float = 4.0
+    seed_cell_fraction: float = 8.0
 
     def bandwidth(self, kind: str) -> float:
         return _by_kind(
