@@ -15,6 +15,12 @@
  * are the same float expressions. (The sums can differ in their last bits: numpy's reduceat adds pairwise,
  * this adds in turn; the identity weights and counts, integers, are exact either way.)
  *
+ * parkagent_nearest_sample: agent/car/detect/pathframe.py's nearest path sample of each point,
+ * what scipy's cKDTree.query gives there. A point metres from a path sampled every 0.1 m is
+ * about as far from dozens of samples, and the tree visits several leaves and pays ~1 us a
+ * query; here the samples are bucketed in square cells and each point looks at the rings of
+ * cells around its own until no nearer sample can lie further out.
+ *
  * parkagent_seen_mask: agent/car/detect/observed.py's seen_mask, the OR over (point, pose,
  * sensor) of "inside the sensor's range and field of view". numpy tests each triple within
  * reach in ~90 ns of temporaries; a line close to the path, in the gaps between the
@@ -169,6 +175,78 @@ void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const int
         out[2] = (in[2] + (double)l1) + (double)h1;
         out[3] = (in[3] + (double)l2) + (double)h2w;
         out[4] = (in[4] + (double)nlo) + (double)nhi;
+    }
+}
+
+/* The samples of one cell tried against the best so far (squared distance; the lowest
+ * index among equal distances). xy is in cell order, order[a] the index of its a-th sample. */
+static inline void nearest_in_cell(const double *xy, const int64_t *order, int64_t a0,
+                                   int64_t a1, double px, double py, double *best, int64_t *arg)
+{
+    if (a0 == a1)
+        return;
+    for (int64_t a = a0; a < a1; a++) {
+        double dx = px - xy[2 * a], dy = py - xy[2 * a + 1];
+        double d = dx * dx + dy * dy;
+        if (d <= *best) {
+            int64_t j = order[a];
+            if (d < *best || j < *arg) {
+                *best = d;
+                *arg = j;
+            }
+        }
+    }
+}
+
+/* For each of the m points q (m, 2, finite): the index of its nearest sample. The k >= 1
+ * samples are bucketed into the nx * ny cells of side g from (x0, y0), xy (k, 2) in cell
+ * order: cell c = iy * nx + ix holds xy[start[c] .. start[c + 1]), sample order[a] being
+ * the a-th. The point's own cell is ring 0; a
+ * sample beyond ring r is at least r g away, so the search stops after the first ring r
+ * with the best distance below r g, or once the rings hold the whole grid. */
+void parkagent_nearest_sample(int64_t m, const double *q, const double *xy, const int64_t *order,
+                              const int64_t *start, int64_t nx, int64_t ny, double x0, double y0,
+                              double g, int64_t *out)
+{
+    for (int64_t i = 0; i < m; i++) {
+        double px = q[2 * i], py = q[2 * i + 1];
+        int64_t cx = floor64((px - x0) / g), cy = floor64((py - y0) / g);
+        double best = INFINITY;
+        int64_t arg = -1;
+        for (int64_t r = 0;; r++) {
+            int64_t xlo = cx - r, xhi = cx + r, ylo = cy - r, yhi = cy + r;
+            int64_t ix0 = xlo > 0 ? xlo : 0, ix1 = xhi < nx - 1 ? xhi : nx - 1;
+            int64_t iy0 = ylo > 0 ? ylo : 0, iy1 = yhi < ny - 1 ? yhi : ny - 1;
+            for (int64_t iy = iy0; iy <= iy1; iy++) {
+                const int64_t *row = start + iy * nx;
+                /* the cells' distance from the point across the rows: a lower bound for a
+                 * cell's samples (a cell that cannot hold a nearer one is not read; the
+                 * bound is conservative by the rounding, as a tie keeps the lower index) */
+                double by = (double)iy * g + y0, dyc = max2(max2(by - py, py - (by + g)), 0.0);
+                if (dyc * dyc > best)
+                    continue;
+                if (iy == ylo || iy == yhi) { /* the ring's top or bottom row: all of it */
+                    for (int64_t ix = ix0; ix <= ix1; ix++) {
+                        double bx = (double)ix * g + x0;
+                        double dxc = max2(max2(bx - px, px - (bx + g)), 0.0);
+                        if (dxc * dxc + dyc * dyc <= best)
+                            nearest_in_cell(xy, order, row[ix], row[ix + 1], px, py, &best,
+                                            &arg);
+                    }
+                } else { /* its sides: the two end cells */
+                    if (xlo >= 0 && xlo < nx)
+                        nearest_in_cell(xy, order, row[xlo], row[xlo + 1], px, py, &best, &arg);
+                    if (xhi != xlo && xhi >= 0 && xhi < nx)
+                        nearest_in_cell(xy, order, row[xhi], row[xhi + 1], px, py, &best, &arg);
+                }
+            }
+            double reach = (double)r * g;
+            if (arg >= 0 && best < reach * reach)
+                break;
+            if (xlo <= 0 && ylo <= 0 && xhi >= nx - 1 && yhi >= ny - 1)
+                break; /* the rings so far hold the whole grid: every sample was tried */
+        }
+        out[i] = arg;
     }
 }
 

@@ -1,8 +1,10 @@
 """The detection's compiled kernels (agent/car/detect/_kernels.c), loaded through ctypes.
 
-Two loops that numpy can only do by building large temporaries: the mean-shift's disc sums
-(agent.car.detect.meanshift) and the field-of-view test over (point, pose, sensor) triples
-(agent.car.detect.observed). Each has a numpy twin that gives the same answer; the twin runs
+Loops that numpy can only do by building large temporaries, or that a tree does a call at a
+time: the mean-shift's disc sums (agent.car.detect.meanshift), the field-of-view test over
+(point, pose, sensor) triples (agent.car.detect.observed), and the nearest path sample of each
+point (agent.car.detect.pathframe; its twin is scipy's cKDTree). Each has a twin that gives
+the same answer; the twin runs
 where the extension was not built (no C compiler at install: it is optional in
 pyproject.toml) or where PARKAGENT_KERNELS=numpy asks for it (the tests compare the two).
 
@@ -29,6 +31,9 @@ def _load():
     lib.parkagent_seen_mask.argtypes = [_I64, _PTR, _I64] + [_PTR] * 5 + [_I64, _PTR, _F64]
     lib.parkagent_seen_mask.argtypes += [_PTR]
     lib.parkagent_seen_mask.restype = None
+    lib.parkagent_nearest_sample.argtypes = [_I64] + [_PTR] * 4 + [_I64] * 2 + [_F64] * 3
+    lib.parkagent_nearest_sample.argtypes += [_PTR]
+    lib.parkagent_nearest_sample.restype = None
     return lib
 
 

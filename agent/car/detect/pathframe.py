@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.car.detect import kernels
 from agent.car.points import Poses
 from agent.model.native import cKDTree  # scipy.spatial.cKDTree, without scipy.spatial's __init__
 
@@ -21,6 +22,10 @@ _STEP_M = 0.1  # resampling step of the path
 # array sized by a distance the input could make as long as it likes.
 _MAX_SAMPLES = 200_000
 _SMOOTH_M = 4.0  # moving-average window along the path
+# The compiled nearest-sample search buckets the samples in square cells of this side: the
+# points lie 1-10 m off the path, so a few rings of cells reach them (agent/car/detect/_kernels.c).
+_NEAR_CELL_M = 2.0
+_NEAR_CELLS_PER_SAMPLE = 4  # more cells than this per sample: larger cells (a long, wide path)
 
 
 @dataclass
@@ -79,13 +84,25 @@ class PathFrame:
             self._kd = cKDTree(self.xy)
         return self._kd
 
+    def nearest_sample(self, p: np.ndarray) -> np.ndarray:
+        """The index of the path sample nearest each point of ``p`` (n, 2): the compiled
+        grid search where it was built and the points are finite, else the KD-tree (the
+        same sample, but where two lie exactly equally near; it refuses a non-finite
+        point)."""
+        lib = kernels.LIB
+        if lib is None or not np.isfinite(p).all():
+            return self._tree().query(p)[1]
+        if not hasattr(self, "_grid"):
+            self._grid = _SampleGrid(self.xy)
+        return self._grid.nearest(lib, p)
+
     def project(self, x, y) -> tuple[np.ndarray, np.ndarray]:
         """World (x, y) -> (s along the path, l to its left). Beyond the path's ends the
         end tangents are extended."""
         p = np.column_stack([np.ravel(x), np.ravel(y)])
         if p.shape[0] == 0:
             return np.empty(0), np.empty(0)
-        _, i = self._tree().query(p)
+        i = self.nearest_sample(p)
         d = p - self.xy[i]
         t = self.tangent[i]
         s = self.s[i] + d[:, 0] * t[:, 0] + d[:, 1] * t[:, 1]
@@ -105,6 +122,45 @@ class PathFrame:
         base = self.xy[i] + (s - self.s[i])[:, None] * t
         normal = np.column_stack([-t[:, 1], t[:, 0]])
         return base + left[:, None] * normal
+
+
+class _SampleGrid:
+    """The path samples bucketed in square cells for parkagent_nearest_sample."""
+
+    def __init__(self, xy: np.ndarray):
+        self.xy = np.ascontiguousarray(xy, dtype=np.float64)
+        lo = self.xy.min(axis=0)
+        span = self.xy.max(axis=0) - lo
+        g = _NEAR_CELL_M
+        limit = _NEAR_CELLS_PER_SAMPLE * len(self.xy) + 1024
+        while (np.floor(span[0] / g) + 1) * (np.floor(span[1] / g) + 1) > limit:
+            g *= 2.0
+        self.g, self.x0, self.y0 = g, float(lo[0]), float(lo[1])
+        ij = np.floor((self.xy - lo) / g).astype(np.int64)
+        self.nx, self.ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+        cell = ij[:, 1] * self.nx + ij[:, 0]
+        self.order = np.argsort(cell, kind="stable").astype(np.int64)
+        self.xy = np.ascontiguousarray(self.xy[self.order])  # read cell by cell
+        counts = np.bincount(cell, minlength=self.nx * self.ny)
+        self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def nearest(self, lib, p: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(p, dtype=np.float64)
+        out = np.empty(q.shape[0], np.int64)
+        lib.parkagent_nearest_sample(
+            q.shape[0],
+            q.ctypes.data,
+            self.xy.ctypes.data,
+            self.order.ctypes.data,
+            self.start.ctypes.data,
+            self.nx,
+            self.ny,
+            self.x0,
+            self.y0,
+            self.g,
+            out.ctypes.data,
+        )
+        return out
 
 
 def _smooth(v: np.ndarray, w: int) -> np.ndarray:
