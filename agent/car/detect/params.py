@@ -116,8 +116,9 @@ class MarginParams:
     # C-SVC with svm_c).
     svm_nu: float = 0.02
     svm_c: float = 1.0
-    # Per cluster, the points nearest its neighbour (the margin's) that the SVM sees.
-    svm_max_points: int = 300
+    # Per cluster, the points nearest its neighbour (the margin's) that the SVM sees: the
+    # support vectors lie among them; a dense pass's 300 cost 1.7x the fit (docs/results.md).
+    svm_max_points: int = 150
     # The SVC fitted through libsvm without scikit-learn's input validation (checked once
     # per process against the estimator's own fit, which takes over if they differ).
     svm_fast_fit: bool = True
