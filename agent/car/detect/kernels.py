@@ -4,9 +4,9 @@ Loops that numpy can only do by building large temporaries, or that a tree does 
 time: the mean-shift's disc sums (agent.car.detect.meanshift), the field-of-view test over
 (point, pose, sensor) triples (agent.car.detect.observed), and the nearest path sample of each
 point (agent.car.detect.pathframe; its twin is scipy's cKDTree). Each has a twin that gives
-the same answer; the twin runs
-where the extension was not built (no C compiler at install: it is optional in
-pyproject.toml) or where PARKAGENT_KERNELS=numpy asks for it (the tests compare the two).
+the same answer; the twin runs where the extension was not built (no C compiler at install:
+it is optional in pyproject.toml) or where PARKAGENT_KERNELS=numpy asks for it (the tests
+compare the two).
 
 C rather than a JIT (numba): a JIT needs memory that is written and then executed, which
 the service's MemoryDenyWriteExecute=yes forbids; this is compiled once, at install.

@@ -128,19 +128,19 @@ class _SampleGrid:
     """The path samples bucketed in square cells for parkagent_nearest_sample."""
 
     def __init__(self, xy: np.ndarray):
-        self.xy = np.ascontiguousarray(xy, dtype=np.float64)
-        lo = self.xy.min(axis=0)
-        span = self.xy.max(axis=0) - lo
+        xy = np.asarray(xy, dtype=np.float64)
+        lo = xy.min(axis=0)
+        span = xy.max(axis=0) - lo
         g = _NEAR_CELL_M
-        limit = _NEAR_CELLS_PER_SAMPLE * len(self.xy) + 1024
+        limit = _NEAR_CELLS_PER_SAMPLE * len(xy) + 1024
         while (np.floor(span[0] / g) + 1) * (np.floor(span[1] / g) + 1) > limit:
             g *= 2.0
         self.g, self.x0, self.y0 = g, float(lo[0]), float(lo[1])
-        ij = np.floor((self.xy - lo) / g).astype(np.int64)
+        ij = np.floor((xy - lo) / g).astype(np.int64)
         self.nx, self.ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
         cell = ij[:, 1] * self.nx + ij[:, 0]
-        self.order = np.argsort(cell, kind="stable").astype(np.int64)
-        self.xy = np.ascontiguousarray(self.xy[self.order])  # read cell by cell
+        self.order = np.argsort(cell, kind="stable").astype(np.int64)  # sample of each slot
+        self.xy = np.ascontiguousarray(xy[self.order])  # in cell order: read cell by cell
         counts = np.bincount(cell, minlength=self.nx * self.ny)
         self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
