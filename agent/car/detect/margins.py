@@ -17,7 +17,7 @@ that its margins are also at +-1.
 The fit uses only the points of each cluster nearest its neighbour (the margin's support
 lies there) to keep it fast on clusters of thousands of points.
 
-Speed: on these problems (at most 2 x 300 points in 2-D) libsvm's solve takes ~0.1 ms, and
+Speed: on these problems (at most 2 x 150 points in 2-D) libsvm's solve takes ~0.1 ms, and
 scikit-learn's ``fit`` spends ~1.5 ms around it validating its input (check_array,
 type_of_target, parameter checks); importing scikit-learn takes over a second. So the fit
 hands the already clean arrays to the very call ``fit`` makes (``sklearn.svm._libsvm.fit``,
@@ -79,7 +79,7 @@ def svm_gap(
     b_xy: np.ndarray,
     u: np.ndarray,
     c: float = 1.0,
-    max_points: int = 300,
+    max_points: int = 150,
     nu: float = 0.0,
     fast_fit: bool = True,
 ) -> MarginGap:

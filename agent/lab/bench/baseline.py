@@ -10,9 +10,9 @@ What one writes first, with the libraries the seed paper's approach suggests:
 - GPS: ``pynmea2.parse`` per line (checksums checked), an epoch's RMC and GGA paired by
   their time field, the fix valid with RMC status A and GGA quality 1..6;
 - detection: the agent's ``detect_segment``, with scikit-learn's
-  ``MeanShift(bandwidth, bin_seeding=False, cluster_all=True)`` in place of
-  agent.car.detect.meanshift, and a C-SVC ``SVC(kernel='linear')`` fitted on every point of the
-  two clusters in place of the nu-SVC on the 300 points nearest the gap.
+  ``MeanShift(bandwidth, seeds, bin_seeding=False, cluster_all=True)`` (the detector's cell
+  seeds) in place of agent.car.detect.meanshift, and a C-SVC ``SVC(kernel='linear')`` fitted
+  on every point of the two clusters in place of the nu-SVC on the 150 points nearest the gap.
 
 Everything in between is the agent's own, so that segmenting and matching mean the same:
 the decoded detections go into the agent's FrontEnd in place of its vectorised decoder (the
