@@ -183,8 +183,6 @@ void parkagent_disc_sums(int64_t m, const double *C, const double *xy, const int
 static inline void nearest_in_cell(const double *xy, const int64_t *order, int64_t a0,
                                    int64_t a1, double px, double py, double *best, int64_t *arg)
 {
-    if (a0 == a1)
-        return;
     for (int64_t a = a0; a < a1; a++) {
         double dx = px - xy[2 * a], dy = py - xy[2 * a + 1];
         double d = dx * dx + dy * dy;
@@ -201,9 +199,10 @@ static inline void nearest_in_cell(const double *xy, const int64_t *order, int64
 /* For each of the m points q (m, 2, finite): the index of its nearest sample. The k >= 1
  * samples are bucketed into the nx * ny cells of side g from (x0, y0), xy (k, 2) in cell
  * order: cell c = iy * nx + ix holds xy[start[c] .. start[c + 1]), sample order[a] being
- * the a-th. The point's own cell is ring 0; a
- * sample beyond ring r is at least r g away, so the search stops after the first ring r
- * with the best distance below r g, or once the rings hold the whole grid. */
+ * the a-th. The point's own cell is ring 0; a sample beyond ring r is at least r g away, so
+ * the search stops after the first ring r with the best distance below r g, or once the
+ * rings hold the whole grid. (The cells' bounds are floats, as the bucketing was: they are
+ * exact to ~1e-12 m, which can only matter between two samples equally near to that.) */
 void parkagent_nearest_sample(int64_t m, const double *q, const double *xy, const int64_t *order,
                               const int64_t *start, int64_t nx, int64_t ny, double x0, double y0,
                               double g, int64_t *out)
@@ -219,9 +218,8 @@ void parkagent_nearest_sample(int64_t m, const double *q, const double *xy, cons
             int64_t iy0 = ylo > 0 ? ylo : 0, iy1 = yhi < ny - 1 ? yhi : ny - 1;
             for (int64_t iy = iy0; iy <= iy1; iy++) {
                 const int64_t *row = start + iy * nx;
-                /* the cells' distance from the point across the rows: a lower bound for a
-                 * cell's samples (a cell that cannot hold a nearer one is not read; the
-                 * bound is conservative by the rounding, as a tie keeps the lower index) */
+                /* the row's distance from the point, then each cell's: a lower bound for
+                 * its samples' (a cell that cannot hold a nearer one is not read) */
                 double by = (double)iy * g + y0, dyc = max2(max2(by - py, py - (by + g)), 0.0);
                 if (dyc * dyc > best)
                     continue;
