@@ -178,8 +178,9 @@ def test_bad_input_is_refused():
     "kind, n, h", [("blobs", 250, 2.5), ("rows", 500, 2.0), ("rows", 400, 4.5)]
 )
 def test_given_seeds_match_sklearn(kind, n, h):
-    """Seeded at given points (the detector's cell seeds, and a seed far off the cloud that
-    sees no sample) as sklearn's MeanShift(seeds=...)."""
+    """Seeded at given points (cell seeds as the detector makes them, of a quarter bandwidth
+    here so that they are well fewer than the points, and a seed far off the cloud that sees
+    no sample) as sklearn's MeanShift(seeds=...)."""
     rng = np.random.default_rng(n + 7)
     if kind == "blobs":
         c = rng.uniform(0, 30, (6, 2))
@@ -192,9 +193,9 @@ def test_given_seeds_match_sklearn(kind, n, h):
     labels, centres = mean_shift(X, h, seeds)
     ref = MeanShift(bandwidth=h, seeds=seeds, cluster_all=True).fit(X)
     assert_same(labels, centres, ref.labels_, ref.cluster_centers_)
-    # and they are not the every-point clustering by construction: fewer seeds, fewer
-    # trajectories, yet the modes of a row of cars are the same
-    every_labels, every_centres = mean_shift(X, h)
+    # not the every-point clustering by construction (fewer seeds, fewer trajectories), yet
+    # a row of cars is clustered nearly alike
+    every_labels, _ = mean_shift(X, h)
     if kind == "rows":
         assert adjusted_rand_score(every_labels, labels) > 0.95
 
