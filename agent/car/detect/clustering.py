@@ -92,6 +92,16 @@ def split_at_voids(labels: np.ndarray, along: np.ndarray, min_void_m: float) -> 
     return out
 
 
+def occupied_cells(xy: np.ndarray, side_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The square cells of side ``side_m`` from the cloud's corner (small coordinates: exact
+    cell arithmetic) that hold points of ``xy`` (n >= 1, 2): each point's cell (0 .. k - 1,
+    the cells in order) and each cell's count."""
+    cell = np.floor((xy - xy.min(axis=0)) / side_m).astype(np.int64)
+    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+    _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
+    return inv, count
+
+
 def cell_seeds(xy: np.ndarray, cell_m: float) -> np.ndarray:
     """Mean-shift's seeds: the mean of the points in each occupied square cell of side
     ``cell_m`` (k, 2), in the cells' order.
@@ -103,10 +113,7 @@ def cell_seeds(xy: np.ndarray, cell_m: float) -> np.ndarray:
     area), and a cell's mean lies among its points, so a small object gets its own seed."""
     if xy.shape[0] == 0:
         return np.empty((0, 2))
-    cell = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
-    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
-    _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
+    inv, count = occupied_cells(xy, cell_m)
     x = np.bincount(inv, weights=xy[:, 0]) / count
     y = np.bincount(inv, weights=xy[:, 1]) / count
     return np.column_stack([x, y])
@@ -211,11 +218,7 @@ def persistent(xy: np.ndarray, expected: float, face_m: float, params: ClusterPa
     # other (the margin covers rounding), so a point whose cell holds k others or more
     # passes without a search; only the rest (~15 % on a slow pass) are counted by the tree,
     # which is what the test costs (a ball query a point, ~2 us).
-    local = xy - xy.min(axis=0)  # small coordinates: exact cell arithmetic
-    side = r / np.sqrt(2.0) * (1.0 - 1e-6)
-    cell = np.floor(local / side).astype(np.int64)
-    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    inv, cnt = occupied_cells(xy, r / np.sqrt(2.0) * (1.0 - 1e-6))
     ok = cnt[inv] >= k + 1  # the cell's count includes the point itself
     rest = np.flatnonzero(~ok)
     if rest.size:
