@@ -605,18 +605,18 @@ def _parse_layout(lay: dict, M: np.ndarray):
 
 def _batch_of(fast: candump_c.ParsedBlock) -> FrameBatch:
     """The FrameBatch of a block the compiled path parsed whole: what ``_Block.batch`` would
-    give for it (channel codes in the order the names first appear, 8 bytes wide unless a
-    frame carries more)."""
+    give for it (channel codes in the order the names first appear). The rows are already
+    8 bytes wide unless a frame carries more: candump_c widens them only for a frame wider
+    than 8 bytes, and here every line was accepted, that one too."""
     index: dict[str, int] = {}
     codes = np.array(
         [index.setdefault(_channel_name(nm), len(index)) for nm in fast.names], np.int16
     )
-    wide = bool((fast.nbytes > 8).any())
     return FrameBatch(
         t=fast.t,
         can_id=fast.can_id,
         dlc=fast.nbytes,
-        data=fast.data if wide else np.ascontiguousarray(fast.data[:, :8]),
+        data=fast.data,
         channel=codes[fast.name],
         channels=tuple(index) or ("",),
         fd=fast.fd,
